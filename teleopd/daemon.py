@@ -1,0 +1,239 @@
+"""
+The daemon: opens the rig (simulators, zenoh, drivers), runs the fixed-rate tasks under
+supervision, serves the admin API, and shuts down in order (motion stopped first).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import structlog
+
+from teleopd import __version__
+from teleopd.config import Config
+from teleopd.drivers import registry
+from teleopd.drivers.arm import ArmDriver
+from teleopd.drivers.base import Driver, DriverContext
+from teleopd.drivers.ft import ForceTorqueDriver
+from teleopd.drivers.master import MasterLink
+from teleopd.drivers.thermometer import ThermometerDriver
+from teleopd.messages import CommandMode, Feedback, JointCommand, JointState, MasterState, Temperature, Wrench
+from teleopd.pipeline.teleop_state import TeleopStateMachine
+from teleopd.runtime.channels import Bounded, DropPolicy, Latest
+from teleopd.runtime.notify import SystemdNotifier
+from teleopd.runtime.supervisor import Shutdown, TaskFailed, raise_when, signal_event, supervised
+from teleopd.runtime.ticker import Ticker
+from teleopd.sim.rig import SimRig
+
+log = structlog.get_logger(__name__).bind(component="daemon")
+
+
+@dataclass
+class Request:
+    """An admin request, applied by the owning task at its next tick."""
+
+    name: str
+    params: dict[str, str]
+    future: asyncio.Future[dict[str, Any]]
+
+
+@dataclass
+class Channels:
+    joints: Latest[JointState] = field(default_factory=lambda: Latest("joints"))
+    commands: Latest[JointCommand] = field(default_factory=lambda: Latest("commands"))
+    master: Latest[MasterState] = field(default_factory=lambda: Latest("master"))
+    wrench: Latest[Wrench] = field(default_factory=lambda: Latest("wrench"))
+    temperature: Latest[Temperature] = field(default_factory=lambda: Latest("temperature"))
+    feedback: Latest[Feedback] = field(default_factory=lambda: Latest("feedback"))
+    requests: Bounded[Request] = field(
+        default_factory=lambda: Bounded("admin_requests", 16, DropPolicy.DROP_NEWEST))
+
+
+class Daemon:
+    """Everything the tasks share; tasks are in ``teleopd.tasks``."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.root = cfg.root
+        self.started_at = time.monotonic()
+        self.sim: SimRig | None = None
+        self.session: Any = None
+        self.admin: Any = None
+        self.operator: Any = None
+        self.drivers: dict[str, Driver] = {}
+        self.ch = Channels()
+        self.sm = TeleopStateMachine()
+        self.tickers: dict[str, Ticker] = {}
+        self.control_info: dict[str, Any] = {}
+        self.faults: list[str] = []
+        self.notifier = SystemdNotifier()
+        self.extra_tasks: list[tuple[str, Callable[[], Awaitable[None]]]] = []
+
+    # -- devices -------------------------------------------------------------------------------
+    @property
+    def arm(self) -> ArmDriver:
+        return self.drivers["arm"]  # type: ignore[return-value]
+
+    @property
+    def master(self) -> MasterLink:
+        return self.drivers["master"]  # type: ignore[return-value]
+
+    @property
+    def ft(self) -> ForceTorqueDriver | None:
+        return self.drivers.get("ft")  # type: ignore[return-value]
+
+    @property
+    def thermometer(self) -> ThermometerDriver | None:
+        return self.drivers.get("thermometer")  # type: ignore[return-value]
+
+    def ticker(self, name: str, rate_hz: float) -> Ticker:
+        t = Ticker(name, rate_hz, backend=self.root.rates.ticker_backend)
+        self.tickers[name] = t
+        return t
+
+    async def open(self) -> None:
+        """Simulators, zenoh, drivers (open → configure → start), admin API, simulated operator."""
+        from teleopd.zenoh_config import open_session
+
+        if self.root.sim is not None:
+            self.sim = SimRig(self.root.sim)
+            self.sim.start()
+        zcfg = self.cfg.section("zenoh")
+        self.session = await asyncio.to_thread(open_session, zcfg)
+        ctx = DriverContext(sim=self.sim, extras={"zenoh_session": self.session,
+                                                  "zenoh_prefix": zcfg.prefix})
+        for key in ("master", "thermometer", "ft", "arm", "gripper"):
+            sec = getattr(self.root, key)
+            if sec is None:
+                continue
+            drv = registry.create(key, sec.driver, sec.options, key, ctx)
+            self.drivers[key] = drv
+            await drv.open()
+            await drv.configure()
+            await drv.start()
+        from teleopd.services.admin import AdminService
+        from teleopd.services.api import register_admin
+
+        self.admin = AdminService(self.session, zcfg.prefix, asyncio.get_running_loop())
+        register_admin(self, self.admin)
+        if self.sim is not None and self.root.sim is not None and self.root.sim.operator.enabled:
+            from teleopd.sim.operator import SimulatedOperator
+
+            op = self.root.sim.operator
+            self.operator = SimulatedOperator(zcfg.client_of(), zcfg.prefix, script=op.script,
+                                              rate_hz=op.rate_hz, start_delay_s=op.start_delay_s)
+            self.operator.start()
+        if self.root.safety.auto_enable:
+            self.sm.enable()
+        log.info("rig_up", rig=self.root.rig, drivers={k: type(d).__name__ for k, d in self.drivers.items()})
+
+    def safe_stop(self, reason: str, fault: bool = True) -> None:
+        """Synchronous, never raises: stop the arm now (brakes on); by default latch a fault."""
+        arm = self.drivers.get("arm")
+        if isinstance(arm, ArmDriver):
+            try:
+                arm.stop_motion()
+            except Exception as exc:  # noqa: BLE001 - the safe path must not raise
+                log.error("safe_stop_failed", error=repr(exc))
+        if fault:
+            self.sm.fault(reason)
+        else:
+            self.sm.disable()
+        log.warning("safe_stop", reason=reason)
+
+    async def close(self, budget_s: float) -> None:
+        """Reverse teardown within a time budget: operator, arm first, other drivers, zenoh, sims."""
+        deadline = time.monotonic() + budget_s
+
+        def left() -> float:
+            return max(0.05, deadline - time.monotonic())
+
+        if self.operator is not None:
+            await asyncio.to_thread(self.operator.stop)
+        order = ["arm", "gripper", "ft", "thermometer", "master"]
+        for key in order:
+            drv = self.drivers.get(key)
+            if drv is None:
+                continue
+            try:
+                await asyncio.wait_for(drv.close(), left())
+            except (TimeoutError, Exception) as exc:
+                log.error("driver_close_failed", driver=key, error=repr(exc))
+        if self.admin is not None:
+            try:
+                self.admin.close()
+            except Exception as exc:
+                log.error("admin_close_failed", error=repr(exc))
+        if self.session is not None:
+            from teleopd.zenoh_config import close_session
+
+            await asyncio.to_thread(close_session, self.session, min(0.5, left()))
+        if self.sim is not None:
+            await asyncio.to_thread(self.sim.stop)
+
+    # -- status --------------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        devices = {}
+        for key, drv in self.drivers.items():
+            sec = getattr(self.root, key)
+            devices[key] = {"driver": sec.driver if sec else "?", "kind": drv.kind,
+                            "state": drv.state.value, "health": drv.health().as_dict()}
+        faults = sorted({f for d in devices.values() for f in d["health"]["faults"]})
+        return {
+            "daemon": {"version": __version__, "pid": os.getpid(),
+                       "uptime_s": round(time.monotonic() - self.started_at, 3),
+                       "state": self.sm.state.value, "rig": self.root.rig,
+                       "engaged": self.sm.state.value == "teleop", "message": self.sm.reason},
+            "tasks": {n: t.stats().as_dict() for n, t in self.tickers.items()},
+            "devices": devices,
+            "control": dict(self.control_info),
+            "faults": faults,
+        }
+
+    def control_tasks_healthy(self) -> bool:
+        return all(t.healthy(2.0) for n, t in self.tickers.items() if n in ("arm_control", "ft"))
+
+
+async def serve(cfg: Config, *, shutdown_trigger: asyncio.Event | None = None,
+                on_ready: Callable[[Daemon], None] | None = None) -> int:
+    """Run the daemon until the trigger (default: SIGINT/SIGTERM); returns the exit code."""
+    import signal
+
+    from teleopd.tasks import build_tasks
+
+    trigger = shutdown_trigger or signal_event(signal.SIGINT, signal.SIGTERM)
+    d = Daemon(cfg)
+    sup = cfg.root.supervision
+    rc = 0
+    try:
+        try:
+            await d.open()
+        except Exception as exc:
+            log.error("start_failed", error=str(exc), action="devices closed; fix and restart")
+            d.safe_stop("start-up failed")
+            return 2
+        d.notifier.ready()
+        d.notifier.status(f"running rig={cfg.root.rig}")
+        if on_ready is not None:
+            on_ready(d)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(raise_when(trigger), name="shutdown-sentinel")
+                for name, body in build_tasks(d):
+                    tg.create_task(supervised(name, body, d.safe_stop, sup.policy,
+                                              sup.max_restarts, sup.restart_window_s), name=name)
+        except* Shutdown:
+            rc = 0
+        except* TaskFailed:
+            rc = 1
+    finally:
+        d.notifier.stopping()
+        d.safe_stop("shutdown", fault=False)
+        await d.close(sup.shutdown_timeout_s)
+        log.info("daemon_stopped", exit_code=rc)
+    return rc

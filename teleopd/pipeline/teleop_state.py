@@ -1,0 +1,112 @@
+"""
+The operator-facing state machine: who may move the arm, and when.
+
+Pure: inputs are passed to ``update`` each control tick (master sample present or not, deadman,
+link presence, drive faults); outputs are the state and whether the clutch must (re-)engage.
+
+States:
+    IDLE      disabled by the operator (``teleopctl disable``) or at start-up
+    ENABLED   armed; the arm holds still until the operator engages (deadman press)
+    TELEOP    engaged: the slave follows the master
+    HOLD      the link was lost or data went stale while engaged; the arm stops and stays
+              stopped until the link is back AND the operator releases and presses the deadman
+    FAULT     a drive or task fault; needs ``teleopctl reset`` then ``enable``
+
+Never resumes motion by itself: entering TELEOP always needs a deadman rising edge observed
+while ENABLED, i.e. a fresh, deliberate press by the operator.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+
+class State(enum.StrEnum):
+    IDLE = "idle"
+    ENABLED = "enabled"
+    TELEOP = "teleop"
+    HOLD = "hold"
+    FAULT = "fault"
+
+
+@dataclass(frozen=True, slots=True)
+class Inputs:
+    master_fresh: bool        # a master sample younger than the configured max age exists
+    deadman: bool             # handle held (False when no fresh sample)
+    peer_alive: bool          # master presence (liveliness + heartbeat)
+    arm_fresh: bool           # joint state younger than its max age
+    faults: tuple[str, ...]   # active drive/device faults
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    state: State
+    engage: bool              # capture the clutch offset this tick (relative mode)
+    moving_allowed: bool      # the controller may follow targets
+    reason: str
+
+
+class TeleopStateMachine:
+    def __init__(self) -> None:
+        self.state = State.IDLE
+        self.reason = "start-up"
+        self._prev_deadman = True   # treat "held at start" as not-a-press: needs a release first
+        self.transitions = 0
+        self._faults: tuple[str, ...] = ()
+
+    # -- operator requests (from teleopctl, applied at the next tick by the owning task) -----
+    def enable(self) -> tuple[bool, str]:
+        if self.state is State.FAULT:
+            return False, f"cannot enable in fault ({self.reason}); run teleopctl reset first"
+        if self._faults:
+            return False, "cannot enable with active faults: " + ", ".join(self._faults)
+        if self.state is State.IDLE:
+            self._go(State.ENABLED, "enabled by operator")
+            self._prev_deadman = True   # a deadman already held must be released and pressed
+        return True, self.state.value
+
+    def disable(self) -> tuple[bool, str]:
+        if self.state is not State.FAULT:
+            self._go(State.IDLE, "disabled by operator")
+        return True, self.state.value
+
+    def reset(self) -> tuple[bool, str]:
+        if self.state is State.FAULT:
+            self._go(State.IDLE, "fault reset by operator")
+        return True, self.state.value
+
+    def fault(self, reason: str) -> None:
+        if self.state is not State.FAULT:
+            self._go(State.FAULT, reason)
+
+    def _go(self, s: State, reason: str) -> None:
+        if s is not self.state:
+            self.transitions += 1
+        self.state, self.reason = s, reason
+
+    # -- per tick --------------------------------------------------------------------------------
+    def update(self, i: Inputs) -> Decision:
+        self._faults = i.faults
+        pressed = i.deadman and i.master_fresh
+        rising = pressed and not self._prev_deadman
+        self._prev_deadman = pressed
+        engage = False
+        link_ok = i.master_fresh and i.peer_alive
+        if i.faults and self.state is not State.IDLE:
+            self.fault("fault: " + ", ".join(i.faults))
+        elif not i.arm_fresh and self.state in (State.TELEOP, State.ENABLED):
+            self.fault("arm state stale")
+        elif self.state is State.TELEOP:
+            if not link_ok:
+                self._go(State.HOLD, "master link lost" if not i.peer_alive else "master data stale")
+            elif not pressed:
+                self._go(State.ENABLED, "deadman released")
+        elif self.state is State.HOLD:
+            if link_ok and not pressed:
+                self._go(State.ENABLED, "link back; press deadman to engage")
+        elif self.state is State.ENABLED:
+            if link_ok and rising:
+                self._go(State.TELEOP, "engaged")
+                engage = True
+        return Decision(self.state, engage, self.state is State.TELEOP, self.reason)

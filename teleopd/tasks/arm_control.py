@@ -1,0 +1,60 @@
+"""
+Arm control at the arm rate (250 Hz): master + joint state -> state machine -> law -> command.
+
+Admin requests (enable, disable, reset) are applied here, at the top of a tick, so the state
+machine has one writer.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Awaitable, Callable
+from typing import TYPE_CHECKING
+
+from teleopd.pipeline.teleop_state import Inputs
+
+if TYPE_CHECKING:
+    from teleopd.daemon import Daemon
+
+
+def make(d: Daemon) -> Callable[[], Awaitable[None]]:
+    async def run() -> None:
+        from teleopd.pipeline.arm_law import ArmLaw
+
+        law = ArmLaw.from_config(d.cfg, d.arm.joint_limits(), d.root.rates.arm_hz)
+        d.law = law  # type: ignore[attr-defined]
+        safety = d.root.safety
+        ticker = d.ticker("arm_control", d.root.rates.arm_hz)
+        try:
+            async for tick in ticker:
+                t0 = time.perf_counter_ns()
+                for req in d.ch.requests.drain():
+                    from teleopd.services.api import apply_request
+
+                    apply_request(d, req)
+                state = d.arm.read_state()
+                if state is not None:
+                    d.ch.joints.publish(state)
+                master = d.master.read()
+                if master is not None and (d.ch.master.peek() is not master):
+                    d.ch.master.publish(master)
+                m = d.ch.master.latest(safety.master_max_age_s)
+                js = d.ch.joints.latest(safety.joint_state_max_age_s)
+                decision = d.sm.update(Inputs(
+                    master_fresh=m is not None,
+                    deadman=bool(m is not None and m.value.deadman),
+                    peer_alive=d.master.peer_alive(),
+                    arm_fresh=js is not None,
+                    faults=js.value.faults if js is not None else (),
+                ))
+                if decision.engage and m is not None and js is not None:
+                    law.engage(m.value, js.value)
+                cmd = law.step(tick.deadline_ns, m, js, decision.moving_allowed)
+                sent = d.arm.write_command(cmd)
+                d.ch.commands.publish(sent)
+                ticker.record_step(time.perf_counter_ns() - t0)
+        finally:
+            d.arm.stop_motion()
+            ticker.close()
+
+    return run

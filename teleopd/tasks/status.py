@@ -1,0 +1,75 @@
+"""
+Status at 4 Hz: systemd watchdog (only while the control tasks meet their deadlines), the
+periodic status line, and the decimated status stream for remote viewers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Awaitable, Callable
+from typing import TYPE_CHECKING, Any
+
+import structlog
+
+if TYPE_CHECKING:
+    from teleopd.daemon import Daemon
+
+log = structlog.get_logger(__name__).bind(task="status")
+
+
+def summary(d: Daemon) -> dict[str, Any]:
+    """The figures of the periodic status line."""
+    out: dict[str, Any] = {"state": d.sm.state.value}
+    for name, t in d.tickers.items():
+        s = t.stats()
+        out[f"{name}_hz"] = round(s.actual_hz, 1)
+    law = getattr(d, "law", None)
+    if law is not None:
+        diag = law.diagnostics()
+        d.control_info = diag
+        out["track_err_mrad"] = round(1000 * diag.get("tracking_error_rad", math.nan), 1)
+        out["tip_err_mm"] = round(1000 * diag.get("tip_error_m", math.nan), 1)
+    w = d.ch.wrench.peek()
+    if w is not None:
+        f = w.force
+        out["contact_n"] = round(math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2), 1)
+        d.control_info["contact_force_n"] = out["contact_n"]
+        d.control_info["wrench_base"] = [round(x, 3) for x in (*w.force, *w.torque)]
+    temp = d.ch.temperature.peek()
+    if temp is not None:
+        out["temp_c"] = round(temp.celsius, 2)
+    fb = d.ch.feedback.peek()
+    if fb is not None:
+        out["feedback"] = fb.mode
+    faults = sorted({f for drv in d.drivers.values() for f in drv.health().faults})
+    if faults:
+        out["faults"] = faults
+    if d.sm.reason:
+        out["reason"] = d.sm.reason
+    return out
+
+
+def make(d: Daemon) -> Callable[[], Awaitable[None]]:
+    async def run() -> None:
+        ticker = d.ticker("status", 4.0)
+        period = d.root.rates.status_period_s
+        next_line = time.monotonic() + period
+        try:
+            async for _tick in ticker:
+                t0 = time.perf_counter_ns()
+                if d.control_tasks_healthy():
+                    d.notifier.watchdog()
+                now = time.monotonic()
+                if now >= next_line:
+                    next_line += period
+                    if next_line < now:
+                        next_line = now + period
+                    log.info("status", **summary(d))
+                    if d.admin is not None:
+                        d.admin.publish_stream("status", d.status())
+                ticker.record_step(time.perf_counter_ns() - t0)
+        finally:
+            ticker.close()
+
+    return run
