@@ -17,7 +17,8 @@ from pathlib import Path
 from teleopd import __version__
 from teleopd.errors import ConfigError, TeleopError
 
-EXIT_CONFIG = 2
+EXIT_CONFIG = 2          # check-config: invalid file
+EXIT_RUN_CONFIG = 78     # run: EX_CONFIG; the unit's RestartPreventExitStatus stops restart loops
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -74,14 +75,9 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         cfg = _load(args.config)
-    except ConfigError as exc:
-        tlog.setup()
-        print(f"teleopd: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
     except TeleopError as exc:
-        tlog.setup()
         print(f"teleopd: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
+        return EXIT_RUN_CONFIG
     root = cfg.root
     if args.state_dir is not None:
         object.__setattr__(root, "state_dir", args.state_dir)

@@ -44,6 +44,10 @@ class RatesConfig(_Strict):
     feedback_hz: float = pydantic.Field(100.0, gt=0, le=1000)
     status_period_s: float = pydantic.Field(1.0, gt=0)
     ticker_backend: Literal["auto", "timerfd", "sleep"] = "auto"
+    # Busy-wait before each deadline (s): trims wake-up lateness but costs that much CPU per
+    # tick and holds the GIL; with five tasks and the simulators in one process it does more
+    # harm than good, so the daemon uses pure timerfd wake-ups by default.
+    ticker_spin_s: float = pydantic.Field(0.0, ge=0, le=0.001)
 
 
 class SupervisionConfig(_Strict):
@@ -97,6 +101,7 @@ class DaemonConfig(_Strict):
     mapping: dict[str, Any] = {}
     control: dict[str, Any] = {}
     ft_pipeline: dict[str, Any] = {}
+    calibration: dict[str, Any] = {}
     feedback: FeedbackConfig = FeedbackConfig()
     rates: RatesConfig = RatesConfig()
     safety: SafetyConfig = SafetyConfig()
@@ -112,6 +117,7 @@ SECTIONS: dict[str, str] = {
     "mapping": "teleopd.pipeline.mapping:MappingConfig",
     "control": "teleopd.pipeline.joint_control:ControlConfig",
     "ft_pipeline": "teleopd.pipeline.ft_stage:FtPipelineConfig",
+    "calibration": "teleopd.pipeline.calibration_arc:ArcConfig",
 }
 
 

@@ -16,6 +16,7 @@ import structlog
 
 from teleopd import __version__
 from teleopd.config import Config
+from teleopd.errors import ConfigError
 from teleopd.drivers import registry
 from teleopd.drivers.arm import ArmDriver
 from teleopd.drivers.base import Driver, DriverContext
@@ -30,7 +31,7 @@ from teleopd.runtime.supervisor import Shutdown, TaskFailed, raise_when, signal_
 from teleopd.runtime.ticker import Ticker
 from teleopd.sim.rig import SimRig
 
-log = structlog.get_logger(__name__).bind(component="daemon")
+log = structlog.get_logger(__name__, component="daemon")
 
 
 @dataclass
@@ -92,7 +93,8 @@ class Daemon:
         return self.drivers.get("thermometer")  # type: ignore[return-value]
 
     def ticker(self, name: str, rate_hz: float) -> Ticker:
-        t = Ticker(name, rate_hz, backend=self.root.rates.ticker_backend)
+        t = Ticker(name, rate_hz, backend=self.root.rates.ticker_backend,
+                   spin_s=self.root.rates.ticker_spin_s)
         self.tickers[name] = t
         return t
 
@@ -116,16 +118,18 @@ class Daemon:
             await drv.open()
             await drv.configure()
             await drv.start()
-        from teleopd.services.admin import AdminService
+        from teleopd.services.admin import AdminService, StreamPublisher
         from teleopd.services.api import register_admin
 
         self.admin = AdminService(self.session, zcfg.prefix, asyncio.get_running_loop())
         register_admin(self, self.admin)
+        self.status_stream = StreamPublisher(self.session, zcfg.prefix, "status", max_rate_hz=2)
         if self.sim is not None and self.root.sim is not None and self.root.sim.operator.enabled:
             from teleopd.sim.operator import SimulatedOperator
 
             op = self.root.sim.operator
-            self.operator = SimulatedOperator(zcfg.client_of(), zcfg.prefix, script=op.script,
+            op_zenoh = zcfg.model_copy(update={"listen": (), "connect": zcfg.listen})
+            self.operator = SimulatedOperator(op_zenoh, zcfg.prefix, script=op.script,
                                               rate_hz=op.rate_hz, start_delay_s=op.start_delay_s)
             self.operator.start()
         if self.root.safety.auto_enable:
@@ -166,6 +170,7 @@ class Daemon:
                 log.error("driver_close_failed", driver=key, error=repr(exc))
         if self.admin is not None:
             try:
+                self.status_stream.close()
                 self.admin.close()
             except Exception as exc:
                 log.error("admin_close_failed", error=repr(exc))
@@ -216,7 +221,8 @@ async def serve(cfg: Config, *, shutdown_trigger: asyncio.Event | None = None,
         except Exception as exc:
             log.error("start_failed", error=str(exc), action="devices closed; fix and restart")
             d.safe_stop("start-up failed")
-            return 2
+            rc = 78 if isinstance(exc, ConfigError) else 1
+            return rc
         d.notifier.ready()
         d.notifier.status(f"running rig={cfg.root.rig}")
         if on_ready is not None:

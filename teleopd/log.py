@@ -1,7 +1,7 @@
 """
 structlog set-up: JSON lines when not on a TTY (journald), readable console on a TTY.
 
-Every component binds ``task=`` or ``driver=`` once (``get_logger(__name__).bind(...)``) so each
+Every component binds ``task=`` or ``driver=`` once (``get_logger(__name__, task=...)`` at module level stays lazy, so it honours the set-up done later in ``main``) so each
 line says where it comes from.
 """
 

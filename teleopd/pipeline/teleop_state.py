@@ -11,6 +11,8 @@ States:
     HOLD      the link was lost or data went stale while engaged; the arm stops and stays
               stopped until the link is back AND the operator releases and presses the deadman
     FAULT     a drive or task fault; needs ``teleopctl reset`` then ``enable``
+    CALIBRATING  the F/T calibration arc moves the arm (``teleopctl calibrate``); any fault or
+              ``teleopctl calibrate --abort`` stops it; it returns to the state it started from
 
 Never resumes motion by itself: entering TELEOP always needs a deadman rising edge observed
 while ENABLED, i.e. a fresh, deliberate press by the operator.
@@ -28,6 +30,7 @@ class State(enum.StrEnum):
     TELEOP = "teleop"
     HOLD = "hold"
     FAULT = "fault"
+    CALIBRATING = "calibrating"
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,6 +57,7 @@ class TeleopStateMachine:
         self._prev_deadman = True   # treat "held at start" as not-a-press: needs a release first
         self.transitions = 0
         self._faults: tuple[str, ...] = ()
+        self._before_calibration = State.IDLE
 
     # -- operator requests (from teleopctl, applied at the next tick by the owning task) -----
     def enable(self) -> tuple[bool, str]:
@@ -76,6 +80,20 @@ class TeleopStateMachine:
             self._go(State.IDLE, "fault reset by operator")
         return True, self.state.value
 
+    def start_calibration(self) -> tuple[bool, str]:
+        if self.state not in (State.IDLE, State.ENABLED):
+            return False, f"cannot calibrate in state {self.state.value}; disable first"
+        if self._faults:
+            return False, "cannot calibrate with active faults: " + ", ".join(self._faults)
+        self._before_calibration = self.state
+        self._go(State.CALIBRATING, "calibration arc")
+        return True, self.state.value
+
+    def finish_calibration(self, reason: str) -> None:
+        if self.state is State.CALIBRATING:
+            self._go(self._before_calibration, reason)
+            self._prev_deadman = True   # re-engaging needs a fresh press
+
     def fault(self, reason: str) -> None:
         if self.state is not State.FAULT:
             self._go(State.FAULT, reason)
@@ -95,8 +113,10 @@ class TeleopStateMachine:
         link_ok = i.master_fresh and i.peer_alive
         if i.faults and self.state is not State.IDLE:
             self.fault("fault: " + ", ".join(i.faults))
-        elif not i.arm_fresh and self.state in (State.TELEOP, State.ENABLED):
+        elif not i.arm_fresh and self.state in (State.TELEOP, State.ENABLED, State.CALIBRATING):
             self.fault("arm state stale")
+        elif self.state is State.CALIBRATING:
+            return Decision(self.state, False, True, self.reason)
         elif self.state is State.TELEOP:
             if not link_ok:
                 self._go(State.HOLD, "master link lost" if not i.peer_alive else "master data stale")

@@ -16,7 +16,7 @@ from collections.abc import Awaitable, Callable
 
 import structlog
 
-log = structlog.get_logger(__name__).bind(component="supervisor")
+log = structlog.get_logger(__name__, component="supervisor")
 
 
 class Shutdown(Exception):

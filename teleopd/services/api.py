@@ -20,7 +20,7 @@ from teleopd.runtime.channels import ChannelFull
 if TYPE_CHECKING:
     from teleopd.daemon import Daemon, Request
 
-log = structlog.get_logger(__name__).bind(component="admin")
+log = structlog.get_logger(__name__, component="admin")
 
 STATE_REQUESTS = ("enable", "disable", "reset")
 
@@ -32,6 +32,22 @@ def register_admin(d: Daemon, admin: Any) -> None:
         for i in registry.describe()]})
     for name in STATE_REQUESTS:
         admin.register(name, _queued(d, name))
+    queued_calibrate = _queued(d, "calibrate")
+
+    async def calibrate(params: dict[str, str]) -> dict[str, Any]:
+        from teleopd.services import calibration
+
+        action = params.get("action", "start")
+        if action == "status":
+            return calibration.status(d)
+        if action == "thermal-fit":   # file I/O: a worker thread, never a tick
+            res, cal = await asyncio.to_thread(calibration.thermal_fit, d)
+            if cal is not None:
+                d.ft_pipeline.set_calibration(cal)  # type: ignore[attr-defined]
+            return res
+        return await queued_calibrate(params)
+
+    admin.register("calibrate", calibrate)
 
 
 def _queued(d: Daemon, name: str) -> Any:
@@ -66,6 +82,18 @@ def apply_request(d: Daemon, req: Request) -> None:
             req.future.set_result({"ok": False, "error": f"reset failed: {exc!r}"})
             return
         ok, msg = d.sm.reset()
+    elif req.name == "calibrate":
+        from teleopd.services import calibration
+
+        action = req.params.get("action", "start")
+        if action == "start":
+            res = calibration.start(d, req.params)
+        elif action == "abort":
+            res = calibration.abort(d)
+        else:
+            res = {"ok": False, "error": f"action={action!r}: use start, abort, status, thermal-fit"}
+        req.future.set_result(res)
+        return
     else:
         req.future.set_result({"ok": False, "error": f"unknown request {req.name}"})
         return

@@ -18,7 +18,7 @@ import structlog
 from teleopd.errors import ConfigError
 from teleopd.sim.model import RigModel, RigModelConfig
 
-log = structlog.get_logger(__name__).bind(component="sim")
+log = structlog.get_logger(__name__, component="sim")
 
 # name -> "module:Class"; imported lazily so a rig without a device pays nothing for it.
 SIMULATORS: dict[str, str] = {

@@ -13,7 +13,7 @@ if TYPE_CHECKING:
 
 def build_tasks(d: Daemon) -> list[tuple[str, Callable[[], Awaitable[None]]]]:
     """The task list for this configuration (optional devices add their tasks)."""
-    from teleopd.tasks import arm_control, feedback, ft_acquisition, status, thermometer
+    from teleopd.tasks import arm_control, feedback, ft_acquisition, startup, status, thermometer
 
     tasks: list[tuple[str, Callable[[], Awaitable[None]]]] = [
         ("arm_control", arm_control.make(d)),
@@ -24,5 +24,6 @@ def build_tasks(d: Daemon) -> list[tuple[str, Callable[[], Awaitable[None]]]]:
     if d.ft is not None:
         tasks.append(("ft", ft_acquisition.make(d)))
         tasks.append(("feedback", feedback.make(d)))
+        tasks.append(("startup", startup.make(d)))
     tasks.extend(d.extra_tasks)
     return tasks

@@ -12,6 +12,7 @@ from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING
 
 from teleopd.pipeline.teleop_state import Inputs
+from teleopd.services import calibration
 
 if TYPE_CHECKING:
     from teleopd.daemon import Daemon
@@ -51,7 +52,10 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
                     law.engage(m.value, js.value)
                 cmd = law.step(tick.deadline_ns, m, js, decision.moving_allowed)
                 sent = d.arm.write_command(cmd)
+                law.sent(sent)
                 d.ch.commands.publish(sent)
+                if law.routine is not None and js is not None:
+                    calibration.on_tick(d, law, js.value)
                 ticker.record_step(time.perf_counter_ns() - t0)
         finally:
             d.arm.stop_motion()

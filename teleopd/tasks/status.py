@@ -15,7 +15,7 @@ import structlog
 if TYPE_CHECKING:
     from teleopd.daemon import Daemon
 
-log = structlog.get_logger(__name__).bind(task="status")
+log = structlog.get_logger(__name__, task="status")
 
 
 def summary(d: Daemon) -> dict[str, Any]:
@@ -66,8 +66,9 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
                     if next_line < now:
                         next_line = now + period
                     log.info("status", **summary(d))
-                    if d.admin is not None:
-                        d.admin.publish_stream("status", d.status())
+                    stream = getattr(d, "status_stream", None)
+                    if stream is not None:
+                        stream.offer(d.status())
                 ticker.record_step(time.perf_counter_ns() - t0)
         finally:
             ticker.close()

@@ -1,0 +1,192 @@
+"""
+F/T pipeline benchmark (issue #5, item 7).
+
+    .venv/bin/python bench/bench_ft.py [--samples N]
+
+Prints:
+1. cost per sample of the whole pipeline, gauges -> FtConversion -> filter -> Compensation
+   (p50 / mean / p99, target <= 15 µs), for the thesis and the adaptive filter, and per stage;
+2. the vibration (deviation from a 0.5 s centred moving average, std) on the dynamic period
+   (30 s on) of KalmanFiltering/thesis_dynamic_calib.csv: raw, thesis filter, adaptive filter;
+3. the 63 % rise time of a 10 N / 1 N·m contact step for both filters, in the same run:
+   on the recording's static noise (and on Table 3.1 white noise), and embedded in the
+   recording's dynamic vibration (step response = output with step - output without).
+
+Without the thesis data (``TELEOPD_THESIS_DATA`` or ../shared/data/thesis) a synthetic 2-50 Hz
+band with the recorded std stands in for the recording.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from teleopd.pipeline.compensation import Compensation
+from teleopd.pipeline.ft_calibration import FtConversion
+from teleopd.pipeline.gravity_fit import fit_arc
+from teleopd.pipeline.kalman import (
+    AdaptiveKalman,
+    ThesisKalman,
+    rise_time_63,
+    run_filter,
+    vibration,
+)
+from tests import thesis_data
+
+RATE = thesis_data.FT_RATE_HZ
+WINDOW = 301
+AXES = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
+STEPS = np.array([10.0, 10.0, 10.0, 1.0, 1.0, 1.0])
+TABLE_3_1_STATIC = np.array([0.1374, 0.1283, 0.1344, 0.0065, 0.0074, 0.0015])
+TABLE_3_1_DYNAMIC = np.array([2.4862, 2.4726, 2.5888, 0.1910, 0.2184, 0.0342])
+
+
+def recording() -> tuple[np.ndarray, str]:
+    """
+    (N, 6) noise recording: static 0-20 s, then motion; synthetic when the data are absent.
+    """
+    d = thesis_data.load_if_present(thesis_data.DYNAMIC_NOISE)
+    if d is not None:
+        return np.asarray(d), "thesis_dynamic_calib.csv"
+    from scipy.signal import butter, sosfilt
+
+    rng = np.random.default_rng(0)
+    static = rng.normal(size=(18_000, 6)) * TABLE_3_1_STATIC
+    sos = butter(2, [2.0, 50.0], btype="band", fs=RATE, output="sos")
+    band = sosfilt(sos, rng.normal(size=(22_000, 6)), axis=0)
+    band *= TABLE_3_1_DYNAMIC / band.std(axis=0)
+    return np.vstack([static, band + rng.normal(size=band.shape) * TABLE_3_1_STATIC]), \
+        "SYNTHETIC 2-50 Hz band (thesis data absent)"
+
+
+def calibration_arc() -> np.ndarray:
+    """
+    Samples (N, 7) to build a realistic calibration from (synthetic if absent).
+    """
+    a = thesis_data.load_if_present(thesis_data.CALIBRATION_ARC)
+    if a is not None:
+        return np.asarray(a)
+    q = np.radians(np.arange(139, -141, -1.0))
+    f = 14.5 * np.column_stack([np.cos(q) * 0.96, np.cos(q) * 0.28, np.sin(q)])
+    t = np.cross([0.0, 0.0, 0.067], f)
+    return np.column_stack([q, np.hstack([f, t]) + [-16, 3.6, -14.7, 0.07, 0.42, -0.07]])
+
+
+def bench_cost(z: np.ndarray, n: int) -> None:
+    """
+    Time the whole pipeline per sample on gauges synthesised from the recording.
+    """
+    rng = np.random.default_rng(1)
+    matrix = np.eye(6) * 1e6 + rng.normal(0.0, 5e4, (6, 6))  # ATI-like, well conditioned
+    counts = 1e6
+    gauges_f = np.linalg.solve(matrix, (z[:n] * counts).T).T * 50.0
+    gauges = [tuple(int(v) for v in row) for row in np.clip(np.round(gauges_f), -32768, 32767)]
+    cal = fit_arc(calibration_arc(), tool="bench")
+    assert cal.arc is not None
+    poses = [tuple(map(tuple, cal.arc.orientation(float(x)).tolist()))
+             for x in np.linspace(-2.4, 2.4, 64)]
+    print(f"\n1. cost per sample, whole pipeline (gauges -> wrench -> filter -> base-frame "
+          f"contact), {n} samples, target <= 15 µs")
+    for name, cls in (("thesis", ThesisKalman), ("adaptive", AdaptiveKalman)):
+        conv, filt, comp = FtConversion(matrix, counts, counts), cls(), Compensation(cal)
+        hint: float | None = None if name == "thesis" else 0.3
+        ts = np.empty(n, dtype=np.int64)
+        pc = time.perf_counter_ns
+        for k in range(n):
+            g = gauges[k]
+            r = poses[k & 63]
+            t0 = pc()
+            w, sat = conv(g)
+            y = filt(w, hint)
+            out = comp(y, r, 31.5)
+            ts[k] = pc() - t0
+        us = ts[n // 10:] / 1e3
+        print(f"   {name:8s} p50 {np.median(us):5.2f} µs  mean {us.mean():5.2f} µs  "
+              f"p99 {np.percentile(us, 99):5.2f} µs  max {us.max():6.1f} µs")
+        del out, sat
+    conv, filt, comp = FtConversion(matrix, counts, counts), AdaptiveKalman(), Compensation(cal)
+    w, _ = conv(gauges[0])
+    y = filt(w, None)
+    pose_np = np.eye(4)
+    pose_np[:3, :3] = np.asarray(poses[5])
+    thk = ThesisKalman()
+    thk(w, None)
+    for label, fn in (("FtConversion", lambda: conv(gauges[0])),
+                      ("ThesisKalman", lambda: thk(w, None)),
+                      ("AdaptiveKalman", lambda: filt(w, 0.3)),
+                      ("Compensation (tuple R)", lambda: comp(y, poses[5], 31.5)),
+                      ("Compensation (4x4 ndarray)", lambda: comp(y, pose_np, 31.5))):
+        m = 20_000
+        t0 = time.perf_counter_ns()
+        for _ in range(m):
+            fn()
+        print(f"   stage {label:27s} {(time.perf_counter_ns() - t0) / m / 1e3:5.2f} µs")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--samples", type=int, default=20_000)
+    args = ap.parse_args()
+    z, source = recording()
+    print(f"F/T pipeline benchmark, noise source: {source}, {len(z)} samples at {RATE:.0f} Hz")
+    bench_cost(z, min(args.samples, len(z)))
+
+    dyn = slice(18_000, None)
+    th = run_filter(ThesisKalman(), z)
+    ad = run_filter(AdaptiveKalman(), z)
+    v_raw = vibration(z, WINDOW)[dyn].std(axis=0)
+    v_th = vibration(th, WINDOW)[dyn].std(axis=0)
+    v_ad = vibration(ad, WINDOW)[dyn].std(axis=0)
+    print("\n2. vibration std on the dynamic period (30 s on), deviation from a 0.5 s centred "
+          "moving average")
+    print("   axis    raw      thesis   adaptive  raw/thesis  raw/adaptive  thesis/adaptive")
+    for i, a in enumerate(AXES):
+        print(f"   {a}  {v_raw[i]:8.4f} {v_th[i]:8.4f} {v_ad[i]:8.4f}   {v_raw[i] / v_th[i]:6.2f}x"
+              f"      {v_raw[i] / v_ad[i]:6.2f}x        {v_th[i] / v_ad[i]:5.2f}x")
+
+    print("\n3. 63 % rise time of a 10 N / 1 N·m step (thesis vs adaptive, same run)")
+    k = 6000
+    stat = z[:12_000] - z[:12_000].mean(axis=0)
+    white = np.random.default_rng(2).normal(size=(12_000, 6)) * TABLE_3_1_STATIC
+    cases = [("static, recorded noise", stat), ("static, Table 3.1 white noise", white)]
+    for label, noise in cases:
+        zs = noise.copy()
+        zs[k:] += STEPS
+        r_th = [rise_time_63(run_filter(ThesisKalman(), zs)[:, i], k, STEPS[i], RATE)
+                for i in range(6)]
+        r_ad = [rise_time_63(run_filter(AdaptiveKalman(), zs)[:, i], k, STEPS[i], RATE)
+                for i in range(6)]
+        print(f"   {label}:")
+        for i, a in enumerate(AXES):
+            print(f"     {a}  thesis {1e3 * r_th[i]:6.1f} ms  adaptive {1e3 * r_ad[i]:6.1f} ms  "
+                  f"ratio {r_th[i] / r_ad[i]:4.2f}x")
+    # Step inside the vibration: response = output(with step) - output(without), so the
+    # vibration itself cancels; several step positions, median.
+    print("   inside the dynamic vibration (median over 8 step positions; the adaptive filter "
+          "is deliberately slower here):")
+    seg = z[18_000:]
+    pos = np.linspace(3000, len(seg) - 3000, 8).astype(int)
+    base_th, base_ad = run_filter(ThesisKalman(), seg), run_filter(AdaptiveKalman(), seg)
+    rt = {"thesis": np.zeros((8, 6)), "adaptive": np.zeros((8, 6))}
+    for j, kk in enumerate(pos):
+        zs = seg.copy()
+        zs[kk:] += STEPS
+        for name, cls, base in (("thesis", ThesisKalman, base_th),
+                                ("adaptive", AdaptiveKalman, base_ad)):
+            resp = run_filter(cls(), zs) - base
+            rt[name][j] = [rise_time_63(resp[:, i], kk, STEPS[i], RATE) for i in range(6)]
+    for i, a in enumerate(AXES):
+        t_, a_ = np.median(rt["thesis"][:, i]), np.median(rt["adaptive"][:, i])
+        print(f"     {a}  thesis {1e3 * t_:6.1f} ms  adaptive {1e3 * a_:6.1f} ms  "
+              f"ratio {t_ / a_:4.2f}x")
+
+
+if __name__ == "__main__":
+    main()

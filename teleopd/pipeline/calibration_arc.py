@@ -1,0 +1,134 @@
+"""
+The calibration-arc procedure (thesis 3.4; protocols.md §5.9): joint 5 sweeps through ±140°
+in a pose where its axis is horizontal, so the tool's weight turns through the sensor frame and
+bias, weight and lever arm can be fitted (``gravity_fit.fit_arc``).
+
+Pure: the arm-control task calls ``target(t_s, q)`` every tick for the joint target and
+``record(q, wrench, rotation)`` with the newest unfiltered flange-frame wrench; it never waits.
+Aborting (or any fault) leaves the target to the controller's stop path, so the arm decelerates
+within its limits.  Samples are binned per degree of the measured joint angle, at most
+``samples_per_degree`` per bin, so the fit weights the arc evenly whatever the tick rate.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+
+import numpy as np
+import pydantic
+from numpy.typing import NDArray
+
+Vec6 = tuple[float, float, float, float, float, float]
+
+
+class ArcConfig(pydantic.BaseModel):
+    """``[calibration]``: pose and sweep of the arc (defaults: CRF's calibrator pose)."""
+
+    model_config = pydantic.ConfigDict(extra="forbid")
+
+    pose: Vec6 = (0.0, -0.7, 0.78, 0.0, 0.0, 0.0)   # rad; joint 5's axis horizontal
+    joint: int = pydantic.Field(4, ge=0, le=5)        # 0-based: joint 5
+    amplitude_rad: float = pydantic.Field(math.radians(140.0), gt=0.5, le=2.6)
+    speed_rad_s: float = pydantic.Field(0.25, gt=0, le=1.0)  # slow: little vibration
+    samples_per_degree: int = pydantic.Field(5, ge=1, le=100)
+    settle_s: float = pydantic.Field(0.5, ge=0)
+    tolerance_rad: float = pydantic.Field(0.01, gt=0)
+    timeout_s: float = pydantic.Field(120.0, gt=0)
+
+
+class Phase(enum.StrEnum):
+    APPROACH = "approach"
+    SETTLE = "settle"
+    SWEEP = "sweep"
+    RETURN = "return"      # back to where the arm was before the arc
+    DONE = "done"
+    ABORTED = "aborted"
+
+
+class ArcRoutine:
+    def __init__(self, cfg: ArcConfig, t0_s: float) -> None:
+        self.cfg = cfg
+        self.phase = Phase.APPROACH
+        self.reason = ""
+        self._t0 = t0_s
+        self._t_phase = t0_s
+        q = list(cfg.pose)
+        q[cfg.joint] = cfg.amplitude_rad
+        self._start = tuple(q)
+        self._bins: dict[int, int] = {}
+        self._rows: list[tuple[float, ...]] = []
+        self._rots: list[NDArray[np.float64]] = []
+        self._sweep_from = cfg.amplitude_rad
+        self._home: tuple[float, ...] | None = None
+
+    @property
+    def sweep_done(self) -> bool:
+        """All samples are in (the arm may still be returning)."""
+        return self.phase in (Phase.RETURN, Phase.DONE)
+
+    @property
+    def active(self) -> bool:
+        return self.phase in (Phase.APPROACH, Phase.SETTLE, Phase.SWEEP, Phase.RETURN)
+
+    @property
+    def progress(self) -> float:
+        """0..1 over the sweep (the approach counts as 0)."""
+        if self.phase in (Phase.DONE, Phase.RETURN):
+            return 1.0
+        if self.phase is not Phase.SWEEP or not self._rows:
+            return 0.0
+        span = 2 * self.cfg.amplitude_rad
+        return min(1.0, (self._sweep_from - self._rows[-1][0]) / span)
+
+    def abort(self, reason: str) -> None:
+        if self.active:
+            self.phase, self.reason = Phase.ABORTED, reason
+
+    def target(self, t_s: float, q: tuple[float, ...]) -> tuple[float, ...] | None:
+        """Joint target for this tick, or None when the routine is over."""
+        c = self.cfg
+        if self._home is None:
+            self._home = tuple(q)
+        if self.active and t_s - self._t0 > c.timeout_s:
+            self.abort(f"timed out after {c.timeout_s:.0f} s")
+        if self.phase is Phase.APPROACH:
+            if max(abs(a - b) for a, b in zip(q, self._start, strict=True)) < c.tolerance_rad:
+                self.phase, self._t_phase = Phase.SETTLE, t_s
+            return self._start
+        if self.phase is Phase.SETTLE:
+            if t_s - self._t_phase >= c.settle_s:
+                self.phase, self._t_phase = Phase.SWEEP, t_s
+            return self._start
+        if self.phase is Phase.SWEEP:
+            s = c.amplitude_rad - c.speed_rad_s * (t_s - self._t_phase)
+            tgt = list(self._start)
+            tgt[c.joint] = max(-c.amplitude_rad, s)
+            if s <= -c.amplitude_rad and abs(q[c.joint] + c.amplitude_rad) < c.tolerance_rad:
+                self.phase = Phase.RETURN
+            return tuple(tgt)
+        if self.phase is Phase.RETURN:
+            assert self._home is not None
+            if max(abs(a - b) for a, b in zip(q, self._home, strict=True)) < c.tolerance_rad:
+                self.phase = Phase.DONE
+                return None
+            return self._home
+        return None
+
+    def record(self, q: tuple[float, ...], wrench: tuple[float, ...],
+               rotation: NDArray[np.float64]) -> None:
+        """Keep a sample during the sweep (binned per degree of the measured joint angle)."""
+        if self.phase is not Phase.SWEEP or not all(math.isfinite(x) for x in wrench):
+            return
+        x = q[self.cfg.joint]
+        b = round(math.degrees(x))
+        n = self._bins.get(b, 0)
+        if n >= self.cfg.samples_per_degree:
+            return
+        self._bins[b] = n + 1
+        self._rows.append((x, *wrench))
+        self._rots.append(np.asarray(rotation, dtype=float)[:3, :3].copy())
+
+    def samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """((N, 7) joint angle + Fx..Tz, (N, 3, 3) R_base_sensor) for ``fit_arc``."""
+        return np.array(self._rows, dtype=float), np.array(self._rots, dtype=float)

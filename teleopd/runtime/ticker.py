@@ -1,0 +1,442 @@
+"""
+Fixed-rate ticks on absolute deadlines for tasks on one asyncio event loop.
+
+Why not ``asyncio.sleep``: the default selector loop rounds every timeout up to a whole
+millisecond, so periodic sleeps wake 0.5-1.2 ms late, and uvloop's timers can even fire early
+(numbers.md §4).  On Linux a ``timerfd`` armed on absolute expiries and watched with
+``loop.add_reader`` wakes the loop through fd readiness, which is not rounded (p99 ~0.2-0.3 ms
+at 1 kHz on a 2-core VM).  Its u64 read is the number of expirations since the last read, so
+missed slots are counted for free and skipped: one tick for the newest slot, never a burst.
+
+The portable fallback (``backend="sleep"``, chosen by ``auto`` where timerfd or ``add_reader``
+is missing) sleeps with ``asyncio.sleep`` until ``spin_s`` before the deadline, then spins on
+``await asyncio.sleep(0)`` (other tasks keep running) until the deadline.  Measured with
+``bench/bench_ticker.py``: its p99 at 1 kHz is near the timerfd's or better, but the spin costs
+CPU (up to ``spin_s`` per tick, a whole core at 1 kHz); with ``spin_s=0`` it is a plain
+``loop.call_at`` wake-up with the ms rounding above.
+
+Every ticker keeps counters (ticks, missed slots, overruns) and wake-lateness and step-duration
+samples in preallocated rings (O(1) per tick; percentiles are computed only by ``stats()``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+import weakref
+from collections.abc import AsyncIterator, Callable
+from typing import Any, Literal, Self
+
+import structlog
+
+from teleopd.errors import ConfigError
+from teleopd.runtime._tickstats import Tick, TickerStats, _Ring, percentiles_us
+from teleopd.runtime._timerfd import TimerFd, timerfd_unavailable_reason
+
+__all__ = ["SLEEP_SPIN_S", "TIMERFD_SPIN_S", "Backend", "Tick", "Ticker", "TickerStats"]
+
+Backend = Literal["auto", "timerfd", "sleep"]
+
+SLEEP_SPIN_S = 1.5e-3
+"""Fallback spin window: one selector rounding step (1 ms) plus epoll timer slack and margin."""
+TIMERFD_SPIN_S = 200e-6
+"""timerfd early-wake margin, then spun on ``sleep(0)``: absorbs the typical kernel/VM wake-up
+delay (p50 ~60-130 µs on the 2-core VM) for ~0.2 ms of CPU per tick; 0 = pure fd wake-up."""
+
+_WARN_INTERVAL_NS = 1_000_000_000   # rate limit of overrun / missed warnings
+_EVENT_RING = 256                   # recent miss / overrun events kept for healthy()
+_NEVER = -(2**62)
+
+
+class Ticker:
+    """
+    Absolute-deadline periodic ticks: ``async for tick in ticker: ...; ticker.end_step(tick)``.
+
+    One iteration at a time; leaving it (break, exception, cancellation, loop shutdown) closes
+    the ticker.  Deadlines are ``first + k * period`` (no drift); late slots are skipped and
+    counted.  ``clock_ns`` must run at real-time rate (deadlines for the timerfd are translated
+    to CLOCK_MONOTONIC through a fixed offset).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        rate_hz: float,
+        *,
+        backend: Backend = "auto",
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        loop: asyncio.AbstractEventLoop | None = None,
+        spin_s: float | None = None,
+        window: int = 4096,
+    ) -> None:
+        if not (math.isfinite(rate_hz) and 0 < rate_hz <= 20_000):
+            raise ConfigError(f"ticker {name}: rate_hz={rate_hz!r} must be in (0, 20000]")
+        if backend not in ("auto", "timerfd", "sleep"):
+            raise ConfigError(f"ticker {name}: backend={backend!r}: use auto, timerfd or sleep")
+        if spin_s is not None and not (math.isfinite(spin_s) and 0 <= spin_s <= 0.05):
+            raise ConfigError(f"ticker {name}: spin_s={spin_s!r} must be in [0, 0.05] s")
+        if window < 16:
+            raise ConfigError(f"ticker {name}: window={window} must be >= 16 samples")
+        self.name = name
+        self.rate_hz = float(rate_hz)
+        self.period_ns = round(1e9 / rate_hz)
+        self._clock_ns = clock_ns
+        self._loop = loop
+        self._spin_s = spin_s
+        self.log = structlog.get_logger(__name__).bind(task=name)
+        self.backend: str = self._pick_backend(backend)
+        self._requested = backend
+        self._spin_ns = self._spin_for(self.backend)
+
+        self._t0: int | None = None        # first deadline (clock_ns domain)
+        self._next_index = 0               # sleep backend: next slot to wait for
+        self._expirations = 0              # timerfd backend: total expirations read
+        self._tfd: TimerFd | None = None
+        self._finalizer: weakref.finalize[Any, Any] | None = None
+        self._reader_on = False
+        self._waiter: asyncio.Future[int] | None = None
+        self._iterating = False
+        self._busy = False
+        self.closed = False
+
+        self.ticks = 0
+        self.missed = 0
+        self.overruns = 0
+        self._last_woke = _NEVER
+        self._lateness = _Ring(window)
+        self._steps = _Ring(window)
+        self._woke = _Ring(window)
+        self._late_max = 0
+        self._step_max = 0
+        self._miss_t = _Ring(_EVENT_RING)
+        self._miss_n = _Ring(_EVENT_RING)
+        self._over_t = _Ring(_EVENT_RING)
+        self._warned = {"overrun": _NEVER, "missed": _NEVER}
+        self._suppressed = {"overrun": 0, "missed": 0}
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    def _pick_backend(self, backend: Backend) -> str:
+        if backend == "sleep":
+            return "sleep"
+        reason = timerfd_unavailable_reason()
+        if reason is None:
+            return "timerfd"
+        if backend == "timerfd":
+            raise ConfigError(
+                f"ticker {self.name}: timerfd unavailable ({reason}); use backend auto or sleep"
+            )
+        self.log.info("ticker_fallback", backend="sleep", reason=reason)
+        return "sleep"
+
+    def _spin_for(self, backend: str) -> int:
+        default = TIMERFD_SPIN_S if backend == "timerfd" else SLEEP_SPIN_S
+        spin = default if self._spin_s is None else self._spin_s
+        return min(round(spin * 1e9), self.period_ns)
+
+    @property
+    def period_s(self) -> float:
+        return self.period_ns * 1e-9
+
+    @property
+    def spin_s(self) -> float:
+        """Effective spin window before each deadline (s)."""
+        return self._spin_ns * 1e-9
+
+    @property
+    def started(self) -> bool:
+        return self._t0 is not None
+
+    def start(self, first_deadline_ns: int | None = None) -> None:
+        """
+        Fix the schedule (default: one period from now) and arm the timer; called by the first
+        iteration when not called before.  Needs the loop (running, or passed as ``loop``).
+        """
+        if self.closed:
+            raise RuntimeError(f"ticker {self.name} is closed")
+        if self._t0 is not None:
+            return
+        if self._loop is None:
+            self._loop = asyncio.get_running_loop()
+        t0 = self._clock_ns() + self.period_ns if first_deadline_ns is None else first_deadline_ns
+        if self.backend == "timerfd":
+            try:
+                self._arm_timerfd(t0)
+            except (OSError, NotImplementedError, RuntimeError) as exc:
+                if self._requested == "timerfd":
+                    raise ConfigError(
+                        f"ticker {self.name}: timerfd on this loop failed ({exc!r}); "
+                        "use backend auto or sleep"
+                    ) from exc
+                self.log.warning("ticker_fallback", backend="sleep", reason=repr(exc))
+                self.backend = "sleep"
+                self._spin_ns = self._spin_for("sleep")
+        self._t0 = t0
+        self.log.info("ticker_started", rate_hz=self.rate_hz, backend=self.backend)
+
+    def _arm_timerfd(self, t0: int) -> None:
+        assert self._loop is not None
+        tfd = TimerFd()
+        try:
+            if self._clock_ns is time.monotonic_ns:
+                offset = 0
+            else:   # translate the caller's clock to CLOCK_MONOTONIC (same rate, fixed offset)
+                a = time.monotonic_ns()
+                c = self._clock_ns()
+                offset = c - (a + time.monotonic_ns()) // 2
+            tfd.arm(t0 - offset - self._spin_ns, self.period_ns)   # early by the spin margin
+            self._loop.add_reader(tfd.fd, self._on_readable)
+        except BaseException:
+            tfd.close()
+            raise
+        self._reader_on = True
+        self._tfd = tfd
+        self._finalizer = weakref.finalize(self, tfd.close)
+
+    def close(self) -> None:
+        """Stop: remove the reader, close the fd, end a pending iteration; idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        if self._tfd is not None:
+            if self._reader_on and self._loop is not None:
+                try:
+                    self._loop.remove_reader(self._tfd.fd)
+                except (RuntimeError, ValueError, OSError):   # loop already closed
+                    pass
+            self._reader_on = False
+            if self._finalizer is not None:
+                self._finalizer()
+        waiter = self._waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(0)
+        self.log.info("ticker_closed", ticks=self.ticks, missed=self.missed,
+                      overruns=self.overruns)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- waiting --------------------------------------------------------------------------
+
+    def __aiter__(self) -> AsyncIterator[Tick]:
+        return self._iterate()
+
+    async def _iterate(self) -> AsyncIterator[Tick]:
+        if self.closed:
+            raise RuntimeError(f"ticker {self.name} is closed")
+        if self._iterating:
+            raise RuntimeError(f"ticker {self.name} is already being iterated")
+        self._iterating = True
+        try:
+            while True:
+                tick = await self.wait()
+                if tick is None:
+                    return
+                yield tick
+        finally:
+            self._iterating = False
+            self.close()
+
+    async def wait(self) -> Tick | None:
+        """The next tick (``None`` once closed). Always yields to the loop at least once."""
+        if self._busy:
+            raise RuntimeError(f"ticker {self.name}: concurrent wait()")
+        if self.closed:
+            return None
+        self.start()
+        self._busy = True
+        try:
+            return await self._next_tick()
+        finally:
+            self._busy = False
+
+    async def _next_tick(self) -> Tick | None:
+        assert self._t0 is not None
+        if self.backend == "timerfd":
+            n = await self._wait_timerfd()
+            if n == 0:
+                return None
+            index = self._expirations + n - 1
+            self._expirations += n
+            missed = n - 1
+            if self._spin_ns:
+                await self._spin_until(self._t0 + index * self.period_ns)
+        else:
+            index, missed = await self._wait_sleep(self._t0)
+        if self.closed:
+            return None
+        woke = self._clock_ns()
+        tick = Tick(index, self._t0 + index * self.period_ns, woke, missed)
+        self._account(tick)
+        return tick
+
+    async def _wait_timerfd(self) -> int:
+        loop = self._loop
+        assert loop is not None and self._tfd is not None
+        fut: asyncio.Future[int] = loop.create_future()
+        self._waiter = fut
+        if not self._reader_on:
+            loop.add_reader(self._tfd.fd, self._on_readable)
+            self._reader_on = True
+        try:
+            return await fut
+        finally:
+            self._waiter = None
+
+    def _on_readable(self) -> None:
+        fut = self._waiter
+        tfd = self._tfd
+        if tfd is None or self.closed:
+            return
+        if fut is None or fut.done():
+            # Nobody waits (the body awaits something else): stop watching, or the
+            # level-triggered fd would spin the loop; the next wait() re-adds it.
+            assert self._loop is not None
+            self._loop.remove_reader(tfd.fd)
+            self._reader_on = False
+            return
+        try:
+            n = tfd.read_expirations()
+        except OSError as exc:
+            fut.set_exception(exc)
+            return
+        if n:
+            fut.set_result(n)
+
+    async def _spin_until(self, deadline: int) -> None:
+        """Yield to the loop until ``deadline``; entered at most ``spin_s`` before it."""
+        clock = self._clock_ns
+        while clock() < deadline and not self.closed:
+            await asyncio.sleep(0)
+
+    async def _wait_sleep(self, t0: int) -> tuple[int, int]:
+        deadline = t0 + self._next_index * self.period_ns
+        clock, spin = self._clock_ns, self._spin_ns
+        yielded = False
+        if spin > 0:
+            remaining = deadline - clock()
+            while remaining > spin and not self.closed:   # coarse: wakes up to ~1 ms late
+                await asyncio.sleep((remaining - spin) * 1e-9)
+                yielded = True
+                remaining = deadline - clock()
+            if remaining > 0:
+                await self._spin_until(deadline)
+                yielded = True
+        else:
+            remaining = deadline - clock()
+            if remaining > 0:
+                await asyncio.sleep(remaining * 1e-9)
+                yielded = True
+        if not yielded:
+            await asyncio.sleep(0)   # a late ticker still lets other tasks run
+        newest = (clock() - t0) // self.period_ns   # newest slot whose deadline has passed
+        index = max(self._next_index, newest)
+        missed = index - self._next_index
+        self._next_index = index + 1
+        return index, missed
+
+    # -- accounting -----------------------------------------------------------------------
+
+    def _account(self, tick: Tick) -> None:
+        self.ticks += 1
+        self._last_woke = tick.woke_ns
+        late = tick.woke_ns - tick.deadline_ns
+        self._lateness.add(late)
+        self._woke.add(tick.woke_ns)
+        self._late_max = max(self._late_max, late)
+        if tick.missed:
+            self.missed += tick.missed
+            self._miss_t.add(tick.woke_ns)
+            self._miss_n.add(tick.missed)
+            self._warn("missed", tick.woke_ns, "ticks_missed", missed=tick.missed,
+                       missed_total=self.missed, index=tick.index)
+
+    def record_step(self, duration_ns: int) -> None:
+        """Record the task body's duration; longer than one period counts as an overrun."""
+        self._steps.add(duration_ns)
+        self._step_max = max(self._step_max, duration_ns)
+        if duration_ns > self.period_ns:
+            self.overruns += 1
+            now = self._clock_ns()
+            self._over_t.add(now)
+            self._warn("overrun", now, "tick_overrun", step_us=duration_ns // 1000,
+                       period_us=self.period_ns // 1000, overruns_total=self.overruns)
+
+    def end_step(self, tick: Tick) -> int:
+        """``record_step`` from the tick's wake-up to now; returns the duration in ns."""
+        d = self._clock_ns() - tick.woke_ns
+        self.record_step(d)
+        return d
+
+    def _warn(self, kind: str, now: int, event: str, **kv: Any) -> None:
+        if now - self._warned[kind] < _WARN_INTERVAL_NS:
+            self._suppressed[kind] += 1
+            return
+        self._warned[kind] = now
+        self.log.warning(event, suppressed=self._suppressed[kind], **kv)
+        self._suppressed[kind] = 0
+
+    def healthy(self, window_s: float = 1.0, *, max_missed: int | None = None,
+                max_overruns: int | None = None, stall_s: float | None = None) -> bool:
+        """
+        Whether the task met its deadlines lately; gates the systemd watchdog.
+
+        False when closed or not started, when the last tick is older than ``stall_s``
+        (default max(4 periods, 50 ms): the task hangs), or when the last ``window_s`` holds
+        more than ``max_missed`` missed slots or ``max_overruns`` overruns (default: 2 % of the
+        window's slots each, so an isolated miss on a non-RT kernel does not get the daemon
+        killed, while a task that keeps missing does).
+        """
+        if self.closed or self._t0 is None:
+            return False
+        now = self._clock_ns()
+        last = self._last_woke if self.ticks else self._t0 - self.period_ns
+        stall_ns = max(4 * self.period_ns, 50_000_000) if stall_s is None else stall_s * 1e9
+        if now - last > stall_ns:
+            return False
+        allowed = int(0.02 * window_s * self.rate_hz)
+        since = now - round(window_s * 1e9)
+        t, n = self._miss_t.values(), self._miss_n.values()
+        if int(n[t >= since].sum()) > (allowed if max_missed is None else max_missed):
+            return False
+        overruns = int((self._over_t.values() >= since).sum())
+        return overruns <= (allowed if max_overruns is None else max_overruns)
+
+    def stats(self) -> TickerStats:
+        """Counters and percentiles (O(window), for status at ~1 Hz, not per tick)."""
+        lp50, lp99, lmax = percentiles_us(self._lateness)
+        sp50, sp99, smax = percentiles_us(self._steps)
+        return TickerStats(
+            name=self.name, backend=self.backend, rate_hz=self.rate_hz,
+            actual_hz=self._actual_hz(), ticks=self.ticks, missed=self.missed,
+            overruns=self.overruns, samples=self._lateness.count,
+            lateness_p50_us=lp50, lateness_p99_us=lp99, lateness_max_us=lmax,
+            step_p50_us=sp50, step_p99_us=sp99, step_max_us=smax,
+            lateness_max_since_start_us=self._late_max / 1e3,
+            step_max_since_start_us=self._step_max / 1e3,
+        )
+
+    def _actual_hz(self) -> float:
+        if self._t0 is None or self.ticks == 0:
+            return 0.0
+        now = self._clock_ns()
+        span = min(1_000_000_000, now - (self._t0 - self.period_ns))
+        woke = self._woke.values()
+        recent = int((woke > now - span).sum())
+        if recent == self._woke.count == self._woke.size:   # ring shorter than the window
+            oldest = int(woke.min())
+            span = max(now - oldest, 1)
+            recent -= 1
+        return recent * 1e9 / span if span > 0 else 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        """``stats().as_dict()``."""
+        return self.stats().as_dict()
+
+    def __repr__(self) -> str:
+        return (f"Ticker({self.name!r}, {self.rate_hz:g} Hz, backend={self.backend!r}, "
+                f"ticks={self.ticks}, missed={self.missed}, overruns={self.overruns})")

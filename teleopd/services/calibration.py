@@ -1,0 +1,209 @@
+"""
+F/T calibration as an operator procedure (``teleopctl calibrate``).
+
+* ``action=start`` — the arc (``pipeline.calibration_arc``) runs on the arm-control task; the
+  fit, the atomic save (previous file kept as ``*.prev``) and the PNG/number report run in a
+  worker thread afterwards, never in a tick.  The new calibration is applied at once.
+* ``action=start mode=thermal`` — the arc is only recorded (samples + mean temperature) into
+  ``<state_dir>/thermal_arcs/``; repeat it during a warm-up, then
+* ``action=thermal-fit`` — fit bias(T) = a·T + b per axis from the recorded arcs and attach the
+  model to the current calibration (R², standard error, excluded axes in the reply).
+* ``action=abort`` — stop the arc; the arm decelerates within its limits.
+* ``action=status`` — phase and progress.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import structlog
+
+from teleopd.pipeline.calibration_arc import ArcConfig, ArcRoutine, Phase  # noqa: F401
+from teleopd.pipeline.gravity_fit import FtCalibration, fit_arc, fit_thermal_arcs
+
+if TYPE_CHECKING:
+    from teleopd.daemon import Daemon
+    from teleopd.messages import JointState
+    from teleopd.pipeline.arm_law import ArmLaw
+
+log = structlog.get_logger(__name__, component="calibration")
+
+
+class CalibrationJob:
+    """One running arc and what to do with it when it ends."""
+
+    def __init__(self, mode: str, routine: ArcRoutine) -> None:
+        self.mode = mode
+        self.routine = routine
+        self.temps: list[float] = []
+        self.result: dict[str, Any] = {}
+        self.finishing = False
+
+
+def _state_dir(d: Daemon) -> Path:
+    p = Path(d.root.state_dir).expanduser()
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def start(d: Daemon, params: dict[str, str]) -> dict[str, Any]:
+    """Applied on the arm-control task (one writer of the state machine)."""
+    law: ArmLaw | None = getattr(d, "law", None)
+    pipe = getattr(d, "ft_pipeline", None)
+    if law is None or pipe is None or d.ft is None:
+        return {"ok": False, "error": "no force-torque sensor configured"}
+    job: CalibrationJob | None = getattr(d, "calibration_job", None)
+    if job is not None and (job.routine.active or job.finishing):
+        return {"ok": False, "error": "a calibration is already running"}
+    mode = params.get("mode", "full")
+    if mode not in ("full", "thermal"):
+        return {"ok": False, "error": f"mode={mode!r}: use full or thermal"}
+    ok, msg = d.sm.start_calibration()
+    if not ok:
+        return {"ok": False, "error": msg}
+    cfg: ArcConfig = d.cfg.section("calibration")
+    routine = ArcRoutine(cfg, time.monotonic())
+    d.calibration_job = CalibrationJob(mode, routine)  # type: ignore[attr-defined]
+    law.start_routine(routine)
+    log.info("calibration_started", mode=mode, pose=cfg.pose,
+             amplitude_deg=round(np.degrees(cfg.amplitude_rad), 1))
+    return {"ok": True, "state": d.sm.state.value, "mode": mode}
+
+
+def abort(d: Daemon, reason: str = "aborted by operator") -> dict[str, Any]:
+    job: CalibrationJob | None = getattr(d, "calibration_job", None)
+    if job is None or not job.routine.active:
+        return {"ok": False, "error": "no calibration running"}
+    job.routine.abort(reason)
+    return {"ok": True, "state": d.sm.state.value}
+
+
+def status(d: Daemon) -> dict[str, Any]:
+    job: CalibrationJob | None = getattr(d, "calibration_job", None)
+    if job is None:
+        return {"ok": True, "phase": "none"}
+    r = job.routine
+    return {"ok": True, "phase": "fitting" if job.finishing else r.phase.value,
+            "progress": round(r.progress, 3), "mode": job.mode, "reason": r.reason,
+            "result": job.result}
+
+
+def on_tick(d: Daemon, law: ArmLaw, js: JointState) -> None:
+    """Per tick while a routine exists: record, and hand the finished arc to a worker."""
+    job: CalibrationJob | None = getattr(d, "calibration_job", None)
+    r = law.routine
+    if job is None or r is None:
+        return
+    if r.phase is Phase.SWEEP:
+        pipe = d.ft_pipeline  # type: ignore[attr-defined]
+        r.record(js.position, pipe.last_raw_flange, pipe.kin.fk_sensor(js.position))
+        t = d.ch.temperature.peek()
+        if t is not None and t.valid:
+            job.temps.append(t.celsius)
+    elif r.phase is Phase.ABORTED:
+        law.routine = None
+        job.result = {"ok": False, "error": r.reason}
+        d.sm.finish_calibration(f"calibration aborted: {r.reason}")
+        log.warning("calibration_aborted", reason=r.reason)
+    elif r.phase is Phase.DONE and not job.finishing:
+        job.finishing = True
+        law.routine = None
+        d.sm.finish_calibration("calibration arc done")
+        asyncio.get_running_loop().create_task(_finish(d, job), name="calibration-fit")
+
+
+async def _finish(d: Daemon, job: CalibrationJob) -> None:
+    samples, rotations = job.routine.samples()
+    temp = float(np.mean(job.temps)) if job.temps else None
+    try:
+        res = await asyncio.to_thread(_fit_and_save, d, job.mode, samples, rotations, temp)
+        if isinstance(res.get("calibration"), FtCalibration):
+            d.ft_pipeline.set_calibration(res.pop("calibration"))  # type: ignore[attr-defined]
+        job.result = res
+        log.info("calibration_done", **{k: v for k, v in res.items() if k != "thermal"})
+        if "report" in res:
+            await _report(res["file"], res["report"])
+    except Exception as exc:  # noqa: BLE001 - reported to the operator, calibration unchanged
+        job.result = {"ok": False, "error": f"fit failed: {exc!r}"}
+        log.error("calibration_failed", error=repr(exc))
+    finally:
+        job.finishing = False
+
+
+async def _report(cal_file: str, rep: str) -> None:
+    """PNG plots in a child process: plotting must not hold this process's GIL."""
+    import sys
+
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "teleopd.services.calibration_report", cal_file,
+            str(Path(rep) / "arc_samples.npz"), rep,
+            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+        _, err = await asyncio.wait_for(proc.communicate(), 120)
+        if proc.returncode != 0:
+            log.warning("calibration_report_failed", code=proc.returncode,
+                        error=err.decode(errors="replace")[-500:])
+        else:
+            log.info("calibration_report_written", report=rep)
+    except (OSError, TimeoutError) as exc:
+        log.warning("calibration_report_failed", error=repr(exc))
+
+
+def _fit_and_save(d: Daemon, mode: str, samples: np.ndarray, rotations: np.ndarray,
+                  temp: float | None) -> dict[str, Any]:
+    from teleopd.pipeline.ft_stage import calibration_path
+
+    sdir = _state_dir(d)
+    if mode == "thermal":
+        arcs = sdir / "thermal_arcs"
+        arcs.mkdir(exist_ok=True)
+        n = len(list(arcs.glob("arc_*.npz")))
+        path = arcs / f"arc_{n:03d}.npz"
+        np.savez(path, samples=samples, rotations=rotations, temperature_c=np.nan if temp is None else temp)
+        return {"ok": True, "recorded": str(path), "temperature_c": temp, "arcs": n + 1}
+    tool = d.root.sim.model.tool_mass_kg if d.root.sim is not None else None
+    cal = fit_arc(samples, tool=f"sim tool {tool} kg" if tool is not None else "configured tool",
+                  temperature_c=temp, rotations=rotations)
+    old = getattr(d.ft_pipeline, "calibration", None)  # type: ignore[attr-defined]
+    if old is not None and old.thermal is not None:
+        cal = cal.model_copy(update={"thermal": old.thermal})
+    path = calibration_path(d)
+    cal.save(path)
+    rep = sdir / "reports" / datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    rep.mkdir(parents=True, exist_ok=True)
+    np.savez(rep / "arc_samples.npz", samples=samples, rotations=rotations)
+    return {"ok": True, "calibration": cal, "file": str(path), "report": str(rep),
+            "weight_n": round(cal.weight_n, 4), "lever_arm_m": round(cal.lever_arm_m, 5),
+            "temperature_c": temp, "samples": int(samples.shape[0]),
+            "gravity_sign": cal.gravity_sign}
+
+
+def thermal_fit(d: Daemon) -> tuple[dict[str, Any], FtCalibration | None]:
+    """Fit the thermal model from the recorded arcs and save it with the current calibration.
+
+    Runs in a worker thread; the caller applies the returned calibration on the loop."""
+    from teleopd.pipeline.ft_stage import calibration_path
+
+    pipe = getattr(d, "ft_pipeline", None)
+    if pipe is None or pipe.calibration is None:
+        return {"ok": False, "error": "no calibration yet: run `teleopctl calibrate` first"}, None
+    arcs_dir = _state_dir(d) / "thermal_arcs"
+    arcs = []
+    for f in sorted(arcs_dir.glob("arc_*.npz")):
+        z = np.load(f)
+        t = float(z["temperature_c"])
+        if np.isfinite(t):
+            arcs.append((z["samples"], t))
+    if len(arcs) < 3:
+        return {"ok": False, "error": f"{len(arcs)} thermal arcs recorded; need at least 3 at "
+                                      "different temperatures (teleopctl calibrate --thermal)"}, None
+    model = fit_thermal_arcs(arcs)
+    cal: FtCalibration = pipe.calibration.model_copy(update={"thermal": model})
+    cal.save(calibration_path(d))
+    return {"ok": True, "arcs": len(arcs), "thermal": json.loads(model.model_dump_json())}, cal
