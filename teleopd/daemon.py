@@ -201,7 +201,19 @@ class Daemon:
         }
 
     def control_tasks_healthy(self) -> bool:
-        return all(t.healthy(2.0) for n, t in self.tickers.items() if n in ("arm_control", "ft"))
+        """Gate of the systemd watchdog: the control tasks tick and miss < 5 % of their slots
+        over 2 s (an isolated miss on a non-RT kernel must not get the daemon killed; a task
+        that hangs or keeps missing must)."""
+        ok = True
+        for name in ("arm_control", "ft"):
+            t = self.tickers.get(name)
+            if t is None:
+                continue
+            if not t.healthy(2.0, max_missed=int(0.05 * 2.0 * t.rate_hz),
+                             max_overruns=int(0.05 * 2.0 * t.rate_hz)):
+                ok = False
+                self.unhealthy_task = name
+        return ok
 
 
 async def serve(cfg: Config, *, shutdown_trigger: asyncio.Event | None = None,

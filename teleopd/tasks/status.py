@@ -55,11 +55,18 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
         ticker = d.ticker("status", 4.0)
         period = d.root.rates.status_period_s
         next_line = time.monotonic() + period
+        withheld = 0
         try:
             async for _tick in ticker:
                 t0 = time.perf_counter_ns()
                 if d.control_tasks_healthy():
                     d.notifier.watchdog()
+                    withheld = 0
+                else:
+                    withheld += 1
+                    if withheld == 1 or withheld % 8 == 0:   # first time, then every 2 s
+                        log.warning("watchdog_withheld", unhealthy=getattr(d, "unhealthy_task", "?"),
+                                    action="systemd restarts the daemon if this persists")
                 now = time.monotonic()
                 if now >= next_line:
                     next_line += period
