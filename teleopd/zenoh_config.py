@@ -57,6 +57,13 @@ def parse_endpoint(endpoint: str, *, allow_port_zero: bool = False) -> tuple[str
             ipaddress.IPv6Address(host[1:-1])
         except ValueError as exc:
             raise ValueError(f"endpoint {endpoint!r}: bad IPv6 address") from exc
+    try:
+        ip = ipaddress.ip_address(host.strip("[]"))
+    except ValueError:
+        ip = None   # a host name
+    if ip is not None and ip.is_multicast:
+        raise ValueError(f"endpoint {endpoint!r}: multicast addresses are not allowed "
+                         "(teleopd links are unicast; scouting stays off)")
     return proto, host, port
 
 

@@ -1,0 +1,68 @@
+"""Configuration files shipped with teleopd validate; errors name key, value and reason."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from teleopd import config
+from teleopd.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class TestShippedConfigs:
+    def test_packaged_sim_default_valid(self) -> None:
+        """The packaged simulated rig validates and uses loopback zenoh without scouting."""
+        c = config.load_default_sim()
+        z = c.section("zenoh")
+        assert all("127.0.0.1" in e for e in (*z.listen, *z.connect))
+        assert z.multicast_scouting is False
+        assert c.root.sim is not None and c.root.sim.operator.enabled
+
+    def test_real_rig_example_valid(self) -> None:
+        """etc/teleopd.toml validates (structure and driver options; no device is opened)."""
+        c = config.load(ROOT / "etc" / "teleopd.toml")
+        assert c.root.sim is None
+        assert c.root.arm.options["channel"] == "can0"
+        assert c.root.ft is not None and c.root.ft.options["bitrate"] == 250000
+        assert c.section("zenoh").multicast_scouting is False
+
+
+def _with(path: str, value: object) -> dict[str, object]:
+    """The packaged config as a dict with one dotted key set."""
+    import tomllib
+
+    data = tomllib.loads(config.default_sim_text())
+    node = data
+    *parents, leaf = path.split(".")
+    for p in parents:
+        node = node.setdefault(p, {})
+    node[leaf] = value
+    return data
+
+
+class TestErrors:
+    @pytest.mark.parametrize(("path", "value", "expected"), [
+        ("rates.ft_hz", 5000, "rates.ft_hz = 5000"),
+        ("control.law", "magic", "control.law = 'magic'"),
+        ("kinematics.limit_margin_rad", "wide", "kinematics.limit_margin_rad = 'wide'"),
+        ("zenoh.listen", ["udp/224.0.0.224:7446"], "zenoh.listen"),
+        ("supervision.policy", "ignore", "supervision.policy = 'ignore'"),
+        ("bogus_key", 1, "bogus_key = 1"),
+        ("arm.options.bitrate", "fast", "arm.options.bitrate = 'fast'"),
+        ("sim.model.tool_mass_kg", -1, "sim.model.tool_mass_kg = -1"),
+    ])
+    def test_error_names_key_and_value(self, path: str, value: object, expected: str) -> None:
+        """A bad value anywhere is reported with its dotted key path and the value."""
+        with pytest.raises(ConfigError) as exc:
+            config.validate(_with(path, value), "t.toml")
+        assert expected in str(exc.value)
+        assert str(exc.value).startswith("t.toml: ")
+
+    def test_missing_section_key(self) -> None:
+        """A missing required key is reported as missing."""
+        with pytest.raises(ConfigError) as exc:
+            config.loads('[master]\ndriver = "zenoh-master"\n', "t.toml")
+        assert "arm = (missing)" in str(exc.value)
