@@ -102,6 +102,7 @@ class DaemonConfig(_Strict):
     control: dict[str, Any] = {}
     ft_pipeline: dict[str, Any] = {}
     calibration: dict[str, Any] = {}
+    realtime: dict[str, Any] = {}
     feedback: FeedbackConfig = FeedbackConfig()
     rates: RatesConfig = RatesConfig()
     safety: SafetyConfig = SafetyConfig()
@@ -118,6 +119,7 @@ SECTIONS: dict[str, str] = {
     "control": "teleopd.pipeline.joint_control:ControlConfig",
     "ft_pipeline": "teleopd.pipeline.ft_stage:FtPipelineConfig",
     "calibration": "teleopd.pipeline.calibration_arc:ArcConfig",
+    "realtime": "teleopd.runtime.gc_tuning:RealtimeConfig",
 }
 
 

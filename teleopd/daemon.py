@@ -235,6 +235,9 @@ async def serve(cfg: Config, *, shutdown_trigger: asyncio.Event | None = None,
             d.safe_stop("start-up failed")
             rc = 78 if isinstance(exc, ConfigError) else 1
             return rc
+        from teleopd.runtime.gc_tuning import apply_realtime
+
+        log.info("realtime", **apply_realtime(cfg.section("realtime")))
         d.notifier.ready()
         d.notifier.status(f"running rig={cfg.root.rig}")
         if on_ready is not None:

@@ -4,16 +4,24 @@ Fixed-rate ticks on absolute deadlines for tasks on one asyncio event loop.
 Why not ``asyncio.sleep``: the default selector loop rounds every timeout up to a whole
 millisecond, so periodic sleeps wake 0.5-1.2 ms late, and uvloop's timers can even fire early
 (numbers.md §4).  On Linux a ``timerfd`` armed on absolute expiries and watched with
-``loop.add_reader`` wakes the loop through fd readiness, which is not rounded (p99 ~0.2-0.3 ms
-at 1 kHz on a 2-core VM).  Its u64 read is the number of expirations since the last read, so
-missed slots are counted for free and skipped: one tick for the newest slot, never a burst.
+``loop.add_reader`` wakes the loop through fd readiness, which is not rounded.  Its u64 read is
+the number of expirations since the last read, so missed slots are counted for free and
+skipped: one tick for the newest slot, never a burst.  By default the fd is armed ``spin_s``
+(200 µs) early and the last stretch is spun on ``await asyncio.sleep(0)`` (other tasks keep
+running), which absorbs the kernel/VM wake-up delay (p50 ~100 µs on the 2-core VM).
+
+Measured by ``bench/bench_ticker.py`` (2-core shared VM, load 0.55, 1 kHz, 5000 ticks, p50 /
+p99 lateness against the awaited deadline): timerfd + 200 µs spin 2 / 210 µs at 19 % CPU;
+pure timerfd 98 / 337 µs at 9 %; ``asyncio.sleep`` 650 / 1207 µs at 7 %.
 
 The portable fallback (``backend="sleep"``, chosen by ``auto`` where timerfd or ``add_reader``
-is missing) sleeps with ``asyncio.sleep`` until ``spin_s`` before the deadline, then spins on
-``await asyncio.sleep(0)`` (other tasks keep running) until the deadline.  Measured with
-``bench/bench_ticker.py``: its p99 at 1 kHz is near the timerfd's or better, but the spin costs
-CPU (up to ``spin_s`` per tick, a whole core at 1 kHz); with ``spin_s=0`` it is a plain
-``loop.call_at`` wake-up with the ms rounding above.
+is missing, e.g. macOS, Windows' proactor loop) sleeps with ``asyncio.sleep`` until ``spin_s``
+(1.5 ms: one rounding step plus slack) before the deadline, then spins the same way.  Measured
+against plain ``loop.call_at``/``asyncio.sleep`` in the same run it wins on lateness (1 kHz p99
+96 vs 1207 µs) but spins up to 1.5 ms per tick (a whole core at 1 kHz, 22 % at 250 Hz), and
+under CPU contention (load 2.8) its tail was worse than plain sleep, because a spinning process
+loses the scheduler's wake-up preference.  It is the default fallback because it is a dev
+fallback; ``spin_s=0`` gives the plain ``call_at`` behaviour at no CPU cost.
 
 Every ticker keeps counters (ticks, missed slots, overruns) and wake-lateness and step-duration
 samples in preallocated rings (O(1) per tick; percentiles are computed only by ``stats()``).
@@ -31,7 +39,7 @@ from typing import Any, Literal, Self
 import structlog
 
 from teleopd.errors import ConfigError
-from teleopd.runtime._tickstats import Tick, TickerStats, _Ring, percentiles_us
+from teleopd.runtime._tickstats import Tick, TickAccounting, TickerStats
 from teleopd.runtime._timerfd import TimerFd, timerfd_unavailable_reason
 
 __all__ = ["SLEEP_SPIN_S", "TIMERFD_SPIN_S", "Backend", "Tick", "Ticker", "TickerStats"]
@@ -42,11 +50,7 @@ SLEEP_SPIN_S = 1.5e-3
 """Fallback spin window: one selector rounding step (1 ms) plus epoll timer slack and margin."""
 TIMERFD_SPIN_S = 200e-6
 """timerfd early-wake margin, then spun on ``sleep(0)``: absorbs the typical kernel/VM wake-up
-delay (p50 ~60-130 µs on the 2-core VM) for ~0.2 ms of CPU per tick; 0 = pure fd wake-up."""
-
-_WARN_INTERVAL_NS = 1_000_000_000   # rate limit of overrun / missed warnings
-_EVENT_RING = 256                   # recent miss / overrun events kept for healthy()
-_NEVER = -(2**62)
+delay (p50 ~100 µs on the 2-core VM) for up to 0.2 ms of CPU per tick; 0 = pure fd wake-up."""
 
 
 class Ticker:
@@ -100,20 +104,7 @@ class Ticker:
         self._busy = False
         self.closed = False
 
-        self.ticks = 0
-        self.missed = 0
-        self.overruns = 0
-        self._last_woke = _NEVER
-        self._lateness = _Ring(window)
-        self._steps = _Ring(window)
-        self._woke = _Ring(window)
-        self._late_max = 0
-        self._step_max = 0
-        self._miss_t = _Ring(_EVENT_RING)
-        self._miss_n = _Ring(_EVENT_RING)
-        self._over_t = _Ring(_EVENT_RING)
-        self._warned = {"overrun": _NEVER, "missed": _NEVER}
-        self._suppressed = {"overrun": 0, "missed": 0}
+        self.acct = TickAccounting(name, self.period_ns, clock_ns, window, self.log)
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -271,7 +262,7 @@ class Ticker:
             return None
         woke = self._clock_ns()
         tick = Tick(index, self._t0 + index * self.period_ns, woke, missed)
-        self._account(tick)
+        self.acct.account(tick)
         return tick
 
     async def _wait_timerfd(self) -> int:
@@ -339,46 +330,32 @@ class Ticker:
         self._next_index = index + 1
         return index, missed
 
-    # -- accounting -----------------------------------------------------------------------
+    # -- accounting (delegated) ----------------------------------------------------------
 
-    def _account(self, tick: Tick) -> None:
-        self.ticks += 1
-        self._last_woke = tick.woke_ns
-        late = tick.woke_ns - tick.deadline_ns
-        self._lateness.add(late)
-        self._woke.add(tick.woke_ns)
-        self._late_max = max(self._late_max, late)
-        if tick.missed:
-            self.missed += tick.missed
-            self._miss_t.add(tick.woke_ns)
-            self._miss_n.add(tick.missed)
-            self._warn("missed", tick.woke_ns, "ticks_missed", missed=tick.missed,
-                       missed_total=self.missed, index=tick.index)
+    @property
+    def ticks(self) -> int:
+        """Ticks delivered since start."""
+        return self.acct.ticks
+
+    @property
+    def missed(self) -> int:
+        """Slots skipped since start."""
+        return self.acct.missed
+
+    @property
+    def overruns(self) -> int:
+        """Steps longer than one period since start."""
+        return self.acct.overruns
 
     def record_step(self, duration_ns: int) -> None:
         """Record the task body's duration; longer than one period counts as an overrun."""
-        self._steps.add(duration_ns)
-        self._step_max = max(self._step_max, duration_ns)
-        if duration_ns > self.period_ns:
-            self.overruns += 1
-            now = self._clock_ns()
-            self._over_t.add(now)
-            self._warn("overrun", now, "tick_overrun", step_us=duration_ns // 1000,
-                       period_us=self.period_ns // 1000, overruns_total=self.overruns)
+        self.acct.record_step(duration_ns)
 
     def end_step(self, tick: Tick) -> int:
         """``record_step`` from the tick's wake-up to now; returns the duration in ns."""
         d = self._clock_ns() - tick.woke_ns
-        self.record_step(d)
+        self.acct.record_step(d)
         return d
-
-    def _warn(self, kind: str, now: int, event: str, **kv: Any) -> None:
-        if now - self._warned[kind] < _WARN_INTERVAL_NS:
-            self._suppressed[kind] += 1
-            return
-        self._warned[kind] = now
-        self.log.warning(event, suppressed=self._suppressed[kind], **kv)
-        self._suppressed[kind] = 0
 
     def healthy(self, window_s: float = 1.0, *, max_missed: int | None = None,
                 max_overruns: int | None = None, stall_s: float | None = None) -> bool:
@@ -393,45 +370,11 @@ class Ticker:
         """
         if self.closed or self._t0 is None:
             return False
-        now = self._clock_ns()
-        last = self._last_woke if self.ticks else self._t0 - self.period_ns
-        stall_ns = max(4 * self.period_ns, 50_000_000) if stall_s is None else stall_s * 1e9
-        if now - last > stall_ns:
-            return False
-        allowed = int(0.02 * window_s * self.rate_hz)
-        since = now - round(window_s * 1e9)
-        t, n = self._miss_t.values(), self._miss_n.values()
-        if int(n[t >= since].sum()) > (allowed if max_missed is None else max_missed):
-            return False
-        overruns = int((self._over_t.values() >= since).sum())
-        return overruns <= (allowed if max_overruns is None else max_overruns)
+        return self.acct.healthy(self._t0, window_s, max_missed, max_overruns, stall_s)
 
     def stats(self) -> TickerStats:
         """Counters and percentiles (O(window), for status at ~1 Hz, not per tick)."""
-        lp50, lp99, lmax = percentiles_us(self._lateness)
-        sp50, sp99, smax = percentiles_us(self._steps)
-        return TickerStats(
-            name=self.name, backend=self.backend, rate_hz=self.rate_hz,
-            actual_hz=self._actual_hz(), ticks=self.ticks, missed=self.missed,
-            overruns=self.overruns, samples=self._lateness.count,
-            lateness_p50_us=lp50, lateness_p99_us=lp99, lateness_max_us=lmax,
-            step_p50_us=sp50, step_p99_us=sp99, step_max_us=smax,
-            lateness_max_since_start_us=self._late_max / 1e3,
-            step_max_since_start_us=self._step_max / 1e3,
-        )
-
-    def _actual_hz(self) -> float:
-        if self._t0 is None or self.ticks == 0:
-            return 0.0
-        now = self._clock_ns()
-        span = min(1_000_000_000, now - (self._t0 - self.period_ns))
-        woke = self._woke.values()
-        recent = int((woke > now - span).sum())
-        if recent == self._woke.count == self._woke.size:   # ring shorter than the window
-            oldest = int(woke.min())
-            span = max(now - oldest, 1)
-            recent -= 1
-        return recent * 1e9 / span if span > 0 else 0.0
+        return self.acct.stats(self.backend, self.rate_hz, self._t0)
 
     def as_dict(self) -> dict[str, Any]:
         """``stats().as_dict()``."""

@@ -60,9 +60,9 @@ def _queued(d: Daemon, name: str) -> Any:
         except ChannelFull:
             return {"ok": False, "error": "too many pending admin requests; retry"}
         try:
-            return await asyncio.wait_for(fut, 1.0)
+            return await asyncio.wait_for(fut, 0.8)
         except TimeoutError:
-            return {"ok": False, "error": "arm-control task did not apply the request within 1 s"}
+            return {"ok": False, "error": "arm-control task did not apply the request within 0.8 s"}
 
     return handler
 
