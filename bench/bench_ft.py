@@ -1,7 +1,7 @@
 """
 F/T pipeline benchmark (issue #5, item 7).
 
-    .venv/bin/python bench/bench_ft.py [--samples N]
+    .venv/bin/python bench/bench_ft.py [--samples N] [--quick]
 
 Prints:
 1. cost per sample of the whole pipeline, gauges -> FtConversion -> filter -> Compensation
@@ -133,10 +133,11 @@ def bench_cost(z: np.ndarray, n: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=20_000)
+    ap.add_argument("--quick", action="store_true", help="5,000 samples")
     args = ap.parse_args()
     z, source = recording()
     print(f"F/T pipeline benchmark, noise source: {source}, {len(z)} samples at {RATE:.0f} Hz")
-    bench_cost(z, min(args.samples, len(z)))
+    bench_cost(z, min(5_000 if args.quick else args.samples, len(z)))
 
     dyn = slice(18_000, None)
     th = run_filter(ThesisKalman(), z)

@@ -228,9 +228,18 @@ async def serve(cfg: Config, *, shutdown_trigger: asyncio.Event | None = None,
     sup = cfg.root.supervision
     rc = 0
     try:
-        try:
-            await d.open()
-        except Exception as exc:
+        opening = asyncio.create_task(d.open(), name="open-rig")
+        stop_wait = asyncio.create_task(trigger.wait(), name="shutdown-during-start")
+        await asyncio.wait({opening, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+        if not opening.done():   # SIGTERM during start-up: do not finish it (no brake release)
+            opening.cancel()
+            await asyncio.gather(opening, return_exceptions=True)
+            log.info("shutdown_during_startup")
+            d.safe_stop("shutdown during start-up", fault=False)
+            return 0
+        stop_wait.cancel()
+        exc = opening.exception()
+        if exc is not None:
             log.error("start_failed", error=str(exc), action="devices closed; fix and restart")
             d.safe_stop("start-up failed")
             rc = 78 if isinstance(exc, ConfigError) else 1

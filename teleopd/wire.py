@@ -87,7 +87,22 @@ class _Versioned(msgspec.Struct):
 _dec_version = msgspec.msgpack.Decoder(_Versioned)
 
 
+MAX_PAYLOAD_BYTES = 4096
+"""A master sample is ~150 bytes; anything far larger is refused before decoding."""
+
+
 def _decode(decoder: msgspec.msgpack.Decoder, data: bytes, what: str):  # type: ignore[no-untyped-def]
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise WireError("malformed", f"{what}: {len(data)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        return _decode_inner(decoder, data, what)
+    except WireError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - e.g. RecursionError on hostile nesting
+        raise WireError("malformed", f"{what}: {type(exc).__name__}") from exc
+
+
+def _decode_inner(decoder: msgspec.msgpack.Decoder, data: bytes, what: str):  # type: ignore[no-untyped-def]
     try:
         return decoder.decode(data)
     except msgspec.ValidationError as exc:

@@ -35,6 +35,9 @@ from teleopd.sim.rig import resolve_endpoint
 _ZERO6: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
+_IMPLAUSIBLE_POS_RAD = 0.2   # beyond the soft limits by more than this: a corrupt sample
+
+
 class PowerballSmpConfig(DriverConfig):
     """Options of the ``powerball-smp`` driver (``[arm.options]``)."""
 
@@ -102,7 +105,7 @@ class PowerballSmp(ArmDriver):
         self.counters: dict[str, int] = dict.fromkeys(
             ("frames_rx", "frames_tx", "error_frames", "decode_errors", "fragment_orphans",
              "unknown_frames", "stale", "send_errors", "velocity_clamped", "refused_near_limit",
-             "failure_replies", "commands", "stops"), 0)
+             "failure_replies", "commands", "stops", "implausible_states"), 0)
 
     # -- lifecycle -----------------------------------------------------------------------------
     async def _open(self) -> None:
@@ -140,6 +143,9 @@ class PowerballSmp(ArmDriver):
                           ConfigParam.MAX_ACC, ConfigParam.MAX_CUR):
                 await asyncio.sleep(0.001)  # CRF: 1 ms before each configuration request
                 r = await self._request(j, smp.encode_get_config(param), Cmd.GET_CONFIG)
+                if len(r) < 7 or r[2] != param:   # a reply to another request: never guess
+                    raise DriverError(f"{self.name}: joint{j.index + 1} answered GET_CONFIG "
+                                      f"0x{int(param):02X} with {r.hex()}; check the bus")
                 values[param] = smp.int32_at(r, 3)
             i = j.index
             maxs[i] = values[ConfigParam.MAX_POS] * smp.RAD_PER_MDEG
@@ -356,7 +362,10 @@ class PowerballSmp(ArmDriver):
                     self._log_limited("node_message", joint=j.index + 1, kind=Cmd(cmd).name,
                                       code=smp.error_name(data[2]))
                 else:
-                    raise smp.SmpDecodeError(f"bad error frame {data.hex()}")
+                    # an error channel frame we cannot read is still an error report: stop
+                    self.counters["decode_errors"] += 1
+                    self._fault(f"joint{j.index + 1}:unreadable_error",
+                                f"node {j.node_id} sent an unreadable error frame {data.hex()}")
                 return
             if cmd in (Cmd.FRAG_START, Cmd.FRAG_END):
                 sample = j.assembler.feed(data)
@@ -375,6 +384,16 @@ class PowerballSmp(ArmDriver):
 
     def _on_sample(self, j: _Joint, s: smp.StateSample) -> None:
         now = time.monotonic_ns()
+        lim = self._limits
+        if lim is not None and (
+                not (lim[0][j.index] - _IMPLAUSIBLE_POS_RAD <= s.position_rad
+                     <= lim[1][j.index] + _IMPLAUSIBLE_POS_RAD)
+                or abs(s.velocity_rad_s) > 2.0 * lim[2][j.index] + 0.1):
+            self.counters["implausible_states"] += 1
+            self._fault(f"joint{j.index + 1}:implausible_state",
+                        f"node {j.node_id} reported {s.position_rad:.3f} rad, "
+                        f"{s.velocity_rad_s:.3f} rad/s: outside what the joint can do")
+            return
         j.pos, j.vel, j.state, j.t_ns = s.position_rad, s.velocity_rad_s, s.state, now
         if s.state & StateBit.ERROR and s.error != smp.NO_ERROR and now > j.ack_until_ns:
             j.error = s.error

@@ -43,6 +43,7 @@ class ArmLaw:
         self.ik_status: dict[str, int] = {s.name: 0 for s in IkStatus}
         self._sq_err = 0.0
         self._n_err = 0
+        self.disengage_request: str | None = None
 
     @classmethod
     def from_config(cls, cfg: Config, drive_limits: Any, rate_hz: float) -> ArmLaw:
@@ -101,7 +102,14 @@ class ArmLaw:
             elif st is not None and st.pose is not None:
                 r = self.kin.ik(st.pose, self._seed if self._seed is not None else state.position)
                 self.ik_status[r.status.name] += 1
-                if r.status is not IkStatus.INVALID_INPUT:
+                if r.status is IkStatus.BRANCH_CHANGE:
+                    # A jump to another arm configuration is never taken while engaged: hold the
+                    # last good target and ask the state machine to disengage; re-engaging
+                    # captures a new clutch offset, so the operator continues without a jump.
+                    target = self._seed
+                    self.disengage_request = (f"IK branch change refused ({r.step_rad:.2f} rad "
+                                              "step): release and press the deadman")
+                elif r.status is not IkStatus.INVALID_INPUT:
                     target = r.q
                     self._seed = r.q
         if not moving_allowed:

@@ -31,6 +31,9 @@ class ArcConfig(pydantic.BaseModel):
     joint: int = pydantic.Field(4, ge=0, le=5)        # 0-based: joint 5
     amplitude_rad: float = pydantic.Field(math.radians(140.0), gt=0.5, le=2.6)
     speed_rad_s: float = pydantic.Field(0.25, gt=0, le=1.0)  # slow: little vibration
+    approach_speed_rad_s: float = pydantic.Field(0.3, gt=0, le=1.0)  # to the pose and back
+    require_deadman: bool = True       # the arc runs only while the deadman is held
+    min_samples: int = pydantic.Field(200, ge=10)   # fewer (stale sensor, short arc): no fit
     samples_per_degree: int = pydantic.Field(5, ge=1, le=100)
     settle_s: float = pydantic.Field(0.5, ge=0)
     tolerance_rad: float = pydantic.Field(0.01, gt=0)
@@ -61,6 +64,8 @@ class ArcRoutine:
         self._rots: list[NDArray[np.float64]] = []
         self._sweep_from = cfg.amplitude_rad
         self._home: tuple[float, ...] | None = None
+        self._end: tuple[float, ...] | None = None
+        self.stale_skipped = 0
 
     @property
     def sweep_done(self) -> bool:
@@ -95,7 +100,8 @@ class ArcRoutine:
         if self.phase is Phase.APPROACH:
             if max(abs(a - b) for a, b in zip(q, self._start, strict=True)) < c.tolerance_rad:
                 self.phase, self._t_phase = Phase.SETTLE, t_s
-            return self._start
+                return self._start
+            return self._ramp(self._home, self._start, t_s - self._t0)
         if self.phase is Phase.SETTLE:
             if t_s - self._t_phase >= c.settle_s:
                 self.phase, self._t_phase = Phase.SWEEP, t_s
@@ -105,20 +111,48 @@ class ArcRoutine:
             tgt = list(self._start)
             tgt[c.joint] = max(-c.amplitude_rad, s)
             if s <= -c.amplitude_rad and abs(q[c.joint] + c.amplitude_rad) < c.tolerance_rad:
-                self.phase = Phase.RETURN
+                self.phase, self._t_phase = Phase.RETURN, t_s
+                self._end = tuple(tgt)
             return tuple(tgt)
         if self.phase is Phase.RETURN:
             assert self._home is not None
             if max(abs(a - b) for a, b in zip(q, self._home, strict=True)) < c.tolerance_rad:
                 self.phase = Phase.DONE
                 return None
-            return self._home
+            return self._ramp(self._end, self._home, t_s - self._t_phase)
+        return None
+
+    def _ramp(self, a: tuple[float, ...] | None, b: tuple[float, ...], dt_s: float) -> tuple[float, ...]:
+        """Straight joint-space line from a to b at the approach speed (the slowest joint sets it)."""
+        if a is None:
+            return b
+        span = max(abs(y - x) for x, y in zip(a, b, strict=True))
+        if span < 1e-9:
+            return b
+        f = min(1.0, self.cfg.approach_speed_rad_s * dt_s / span)
+        return tuple(x + f * (y - x) for x, y in zip(a, b, strict=True))
+
+    def check_limits(self, q_min: tuple[float, ...], q_max: tuple[float, ...]) -> str | None:
+        """Why the arc cannot run within these joint limits, or None."""
+        c = self.cfg
+        for j, v in enumerate(c.pose):
+            lo, hi = q_min[j], q_max[j]
+            ext = (v - c.amplitude_rad, v + c.amplitude_rad) if j == c.joint else (v, v)
+            if ext[0] < lo + 0.05 or ext[1] > hi - 0.05:
+                return (f"calibration pose joint {j + 1} = {v:.3f} rad (sweep {ext[0]:.3f}.."
+                        f"{ext[1]:.3f}) is outside the limits {lo:.3f}..{hi:.3f} minus 0.05 rad")
         return None
 
     def record(self, q: tuple[float, ...], wrench: tuple[float, ...],
-               rotation: NDArray[np.float64]) -> None:
-        """Keep a sample during the sweep (binned per degree of the measured joint angle)."""
-        if self.phase is not Phase.SWEEP or not all(math.isfinite(x) for x in wrench):
+               rotation: NDArray[np.float64], fresh: bool = True) -> None:
+        """Keep a sample during the sweep (binned per degree of the measured joint angle).
+
+        ``fresh`` False (the wrench is older than the sensor's stale limit) skips and counts it:
+        a frozen reading must never enter the fit."""
+        if self.phase is not Phase.SWEEP:
+            return
+        if not fresh or not all(math.isfinite(x) for x in wrench):
+            self.stale_skipped += 1
             return
         x = q[self.cfg.joint]
         b = round(math.degrees(x))
@@ -128,6 +162,20 @@ class ArcRoutine:
         self._bins[b] = n + 1
         self._rows.append((x, *wrench))
         self._rots.append(np.asarray(rotation, dtype=float)[:3, :3].copy())
+
+    def validate(self) -> str | None:
+        """Why the recorded arc must not be fitted, or None (checked before anything is saved)."""
+        rows = np.array(self._rows, dtype=float) if self._rows else np.zeros((0, 7))
+        c = self.cfg
+        if len(rows) < c.min_samples:
+            return f"only {len(rows)} fresh samples (need {c.min_samples}); {self.stale_skipped} stale"
+        span = float(np.ptp(rows[:, 0]))
+        if span < 1.5 * c.amplitude_rad:
+            return f"the sweep covered {np.degrees(span):.0f}° only"
+        distinct = len(np.unique(np.round(rows[:, 1:], 4), axis=0)) / len(rows)
+        if distinct < 0.5:
+            return f"the wrench readings repeat ({100 * distinct:.0f} % distinct): sensor frozen?"
+        return None
 
     def samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """((N, 7) joint angle + Fx..Tz, (N, 3, 3) R_base_sensor) for ``fit_arc``."""

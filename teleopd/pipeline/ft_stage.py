@@ -63,6 +63,7 @@ class FtPipeline:
         self._last_cmd: JointCommand | None = None
         self.last_flange: tuple[float, ...] = (0.0,) * 6   # filtered, flange frame (calibration)
         self.last_raw_flange: tuple[float, ...] = (0.0,) * 6
+        self.last_raw_t_ns = 0                              # acquisition time of last_raw_flange
         self.no_pose = 0
 
     @classmethod
@@ -83,6 +84,7 @@ class FtPipeline:
                  command: JointCommand | None) -> Wrench | None:
         w, saturated = self.convert(raw.gauges, raw.saturated)
         self.last_raw_flange = w
+        self.last_raw_t_ns = raw.t_ns
         hint = None
         if command is not None and self._last_cmd is not None:
             dt = (command.t_ns - self._last_cmd.t_ns) * 1e-9

@@ -284,10 +284,15 @@ class AnalyticIk:
     # -- public ---------------------------------------------------------------------------------
 
     def nearest(
-        self, w: Sequence[float], seed: Sequence[float], bias: float, clamp: bool = True
+        self, w: Sequence[float], seed: Sequence[float], bias: float, clamp: bool = True,
+        stay: bool = False,
     ) -> tuple[_Cand | None, bool, bool]:
         """
         The in-limit solution nearest the seed (L2 in joint space, plus ``bias`` when elbow-down).
+
+        ``stay`` (streaming): the elbow-down penalty is min(bias, distance), so a solution at the
+        seed itself is never traded for a mirrored elbow-up one a little further away (engaging
+        at a straight elbow must not move the arm); far from the seed the preference holds.
 
         Branch and bound: arm solutions are ranked by their 3-joint distance, a lower bound of the
         6-joint one, so the wrist is usually decomposed once.
@@ -318,7 +323,9 @@ class AnalyticIk:
                     continue
                 q1, q2, q3 = w1, w2, w3
             d = (q1 - s0) ** 2 + (q2 - s1_) ** 2 + (q3 - s2) ** 2
-            ranked.append((math.sqrt(d) + bias * down, d, q1, q2, q3, c1, sn1, bits, t2 + self._c2 * t3))
+            dist = math.sqrt(d)
+            pen = (min(bias, dist) if stay else bias) * down
+            ranked.append((dist + pen, d, q1, q2, q3, c1, sn1, bits, t2 + self._c2 * t3))
         if len(ranked) > 1:
             ranked.sort()
         best_cost = math.inf

@@ -57,7 +57,7 @@ class ControlConfig(pydantic.BaseModel):
     # in 20 ms (5 cycles at 250 Hz).
     max_jerk: Vec6 = (200.0,) * 6             # rad/s³
     max_target_age_s: float = pydantic.Field(0.05, gt=0)   # 5 samples of a 100 Hz IK stream
-    position_margin_rad: float = pydantic.Field(0.1, ge=0)  # targets kept this far inside
+    position_margin_rad: float = pydantic.Field(0.1, ge=0.05)  # targets kept this far inside (> the drive's 0.02 rad refusal zone)
     latency_s: float = pydantic.Field(0.02, ge=0)   # drive velocity lag in the braking curve
     target_jump_rad: float = pydantic.Field(0.1, gt=0)  # bigger sample step = branch flip: no FF
     max_extrapolation_s: float = pydantic.Field(0.02, ge=0)  # lead a ZOH target by its age

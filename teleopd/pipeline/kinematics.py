@@ -388,7 +388,7 @@ class PowerballKinematics:
             return self._numeric(arr, seed_t, continuous)
         w = self._wrist(x)
         bias = cfg.above_bias_rad if continuous else cfg.cold_above_bias_rad
-        cand, clamped, _ = self._analytic.nearest(w, seed_t, bias)
+        cand, clamped, _ = self._analytic.nearest(w, seed_t, bias, stay=continuous)
         if cand is not None:
             q = cand.q
             s0, s1, s2, s3, s4, s5 = seed_t

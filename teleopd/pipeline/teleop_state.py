@@ -58,6 +58,8 @@ class TeleopStateMachine:
         self.transitions = 0
         self._faults: tuple[str, ...] = ()
         self._before_calibration = State.IDLE
+        self._calibration_needs_deadman = True
+        self._pressed = False
 
     # -- operator requests (from teleopctl, applied at the next tick by the owning task) -----
     def enable(self) -> tuple[bool, str]:
@@ -75,17 +77,39 @@ class TeleopStateMachine:
             self._go(State.IDLE, "disabled by operator")
         return True, self.state.value
 
+    def disengage(self, reason: str) -> None:
+        """Drop out of TELEOP (e.g. an IK branch change was refused): re-engage with a new press."""
+        if self.state is State.TELEOP:
+            self._go(State.ENABLED, reason)
+            self._prev_deadman = True
+
+    def update_moving_allowed(self) -> Decision:
+        """The decision after an out-of-band change this tick (no new inputs)."""
+        return Decision(self.state, False, self.state in (State.TELEOP, State.CALIBRATING),
+                        self.reason)
+
     def reset(self) -> tuple[bool, str]:
+        if self.state not in (State.FAULT, State.IDLE):
+            return False, f"reset only in fault or idle (now {self.state.value}); disable first"
         if self.state is State.FAULT:
             self._go(State.IDLE, "fault reset by operator")
         return True, self.state.value
 
-    def start_calibration(self) -> tuple[bool, str]:
-        if self.state not in (State.IDLE, State.ENABLED):
-            return False, f"cannot calibrate in state {self.state.value}; disable first"
+    def start_calibration(self, require_deadman: bool = True) -> tuple[bool, str]:
+        """
+        The arc moves the arm on its own: only from ENABLED (the operator enabled the rig),
+        with no active fault and — unless the rig is simulated and says otherwise — with the
+        deadman held now and for the whole arc (release or link loss aborts it).
+        """
+        if self.state is not State.ENABLED:
+            return False, (f"cannot calibrate in state {self.state.value}: "
+                           "`teleopctl enable` first (and not while teleoperating)")
         if self._faults:
             return False, "cannot calibrate with active faults: " + ", ".join(self._faults)
+        if require_deadman and not self._pressed:
+            return False, "hold the deadman to calibrate: the arc moves the arm"
         self._before_calibration = self.state
+        self._calibration_needs_deadman = require_deadman
         self._go(State.CALIBRATING, "calibration arc")
         return True, self.state.value
 
@@ -106,16 +130,24 @@ class TeleopStateMachine:
     # -- per tick --------------------------------------------------------------------------------
     def update(self, i: Inputs) -> Decision:
         self._faults = i.faults
-        pressed = i.deadman and i.master_fresh
-        rising = pressed and not self._prev_deadman
-        self._prev_deadman = pressed
-        engage = False
         link_ok = i.master_fresh and i.peer_alive
+        pressed = i.deadman and link_ok
+        self._pressed = pressed
+        rising = pressed and not self._prev_deadman
+        # Without fresh data from a present master the handle is unknown: a press only counts
+        # once a release has been seen again (a data gap is never a rising edge).
+        self._prev_deadman = pressed if link_ok else True
+        engage = False
         if i.faults and self.state is not State.IDLE:
             self.fault("fault: " + ", ".join(i.faults))
         elif not i.arm_fresh and self.state in (State.TELEOP, State.ENABLED, State.CALIBRATING):
             self.fault("arm state stale")
         elif self.state is State.CALIBRATING:
+            if self._calibration_needs_deadman and not pressed:
+                self._go(self._before_calibration,
+                         "calibration aborted: " + ("deadman released" if link_ok else "master link lost"))
+                self._prev_deadman = True
+                return Decision(self.state, False, False, self.reason)
             return Decision(self.state, False, True, self.reason)
         elif self.state is State.TELEOP:
             if not link_ok:

@@ -73,9 +73,15 @@ def apply_request(d: Daemon, req: Request) -> None:
         return
     if req.name == "enable":
         ok, msg = d.sm.enable()
+        if ok:
+            d.arm.resume_motion()   # clear the safe-stop latch: the deadman still gates motion
     elif req.name == "disable":
         ok, msg = d.sm.disable()
     elif req.name == "reset":
+        if d.sm.state.value not in ("fault", "idle"):
+            req.future.set_result({"ok": False, "state": d.sm.state.value,
+                                   "error": "reset only in fault or idle; disable first"})
+            return
         try:
             d.arm.reset_faults()
         except Exception as exc:  # noqa: BLE001 - reported to the operator

@@ -25,7 +25,7 @@ import numpy as np
 import structlog
 
 from teleopd.pipeline.calibration_arc import ArcConfig, ArcRoutine, Phase  # noqa: F401
-from teleopd.pipeline.gravity_fit import FtCalibration, fit_arc, fit_thermal_arcs
+from teleopd.pipeline.gravity_fit import FtCalibration, arc_residuals, fit_arc, fit_thermal_arcs
 
 if TYPE_CHECKING:
     from teleopd.daemon import Daemon
@@ -64,11 +64,18 @@ def start(d: Daemon, params: dict[str, str]) -> dict[str, Any]:
     mode = params.get("mode", "full")
     if mode not in ("full", "thermal"):
         return {"ok": False, "error": f"mode={mode!r}: use full or thermal"}
-    ok, msg = d.sm.start_calibration()
-    if not ok:
-        return {"ok": False, "error": msg}
     cfg: ArcConfig = d.cfg.section("calibration")
     routine = ArcRoutine(cfg, time.monotonic())
+    lim = law.controller.limiter.limits
+    why = routine.check_limits(tuple(lim.q_min), tuple(lim.q_max))
+    if why is not None:
+        return {"ok": False, "error": why}
+    ft_faults = d.ft.health().faults
+    if ft_faults:
+        return {"ok": False, "error": "F/T sensor faults: " + ", ".join(ft_faults)}
+    ok, msg = d.sm.start_calibration(require_deadman=cfg.require_deadman)
+    if not ok:
+        return {"ok": False, "error": msg}
     d.calibration_job = CalibrationJob(mode, routine)  # type: ignore[attr-defined]
     law.start_routine(routine)
     log.info("calibration_started", mode=mode, pose=cfg.pose,
@@ -100,9 +107,12 @@ def on_tick(d: Daemon, law: ArmLaw, js: JointState) -> None:
     r = law.routine
     if job is None or r is None:
         return
+    if r.active and d.ft is not None and d.ft.health().faults:
+        r.abort("F/T sensor fault: " + ", ".join(d.ft.health().faults))
     if r.phase is Phase.SWEEP:
         pipe = d.ft_pipeline  # type: ignore[attr-defined]
-        r.record(js.position, pipe.last_raw_flange, pipe.kin.fk_sensor(js.position))
+        fresh = (time.monotonic_ns() - pipe.last_raw_t_ns) * 1e-9 <= d.root.safety.wrench_max_age_s
+        r.record(js.position, pipe.last_raw_flange, pipe.kin.fk_sensor(js.position), fresh)
         t = d.ch.temperature.peek()
         if t is not None and t.valid:
             job.temps.append(t.celsius)
@@ -119,6 +129,12 @@ def on_tick(d: Daemon, law: ArmLaw, js: JointState) -> None:
 
 
 async def _finish(d: Daemon, job: CalibrationJob) -> None:
+    why = job.routine.validate()
+    if why is not None:
+        job.result = {"ok": False, "error": f"calibration rejected: {why}; nothing saved"}
+        job.finishing = False
+        log.error("calibration_rejected", reason=why)
+        return
     samples, rotations = job.routine.samples()
     temp = float(np.mean(job.temps)) if job.temps else None
     try:
@@ -170,6 +186,11 @@ def _fit_and_save(d: Daemon, mode: str, samples: np.ndarray, rotations: np.ndarr
     tool = d.root.sim.model.tool_mass_kg if d.root.sim is not None else None
     cal = fit_arc(samples, tool=f"sim tool {tool} kg" if tool is not None else "configured tool",
                   temperature_c=temp, rotations=rotations)
+    resid = arc_residuals(cal, samples)
+    rms = float(np.sqrt(np.mean(np.sum(resid[:, :3] ** 2, axis=1))))
+    if cal.weight_n < 0.5 or rms > 2.0:
+        raise ValueError(f"implausible fit (weight {cal.weight_n:.2f} N, residual RMS {rms:.2f} N): "
+                         "contact or a moving load during the arc? nothing saved")
     old = getattr(d.ft_pipeline, "calibration", None)  # type: ignore[attr-defined]
     if old is not None and old.thermal is not None:
         cal = cal.model_copy(update={"thermal": old.thermal})
@@ -181,6 +202,7 @@ def _fit_and_save(d: Daemon, mode: str, samples: np.ndarray, rotations: np.ndarr
     return {"ok": True, "calibration": cal, "file": str(path), "report": str(rep),
             "weight_n": round(cal.weight_n, 4), "lever_arm_m": round(cal.lever_arm_m, 5),
             "temperature_c": temp, "samples": int(samples.shape[0]),
+            "residual_rms_n": round(rms, 4),
             "gravity_sign": cal.gravity_sign}
 
 

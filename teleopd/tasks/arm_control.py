@@ -11,11 +11,15 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING
 
+import structlog
+
 from teleopd.pipeline.teleop_state import Inputs
 from teleopd.services import calibration
 
 if TYPE_CHECKING:
     from teleopd.daemon import Daemon
+
+log = structlog.get_logger(__name__, task="arm_control")
 
 
 def make(d: Daemon) -> Callable[[], Awaitable[None]]:
@@ -49,8 +53,15 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
                     faults=js.value.faults if js is not None else (),
                 ))
                 if decision.engage and m is not None and js is not None:
-                    law.engage(m.value, js.value)
+                    if not law.engage(m.value, js.value):
+                        log.error("engage_failed", reason="master sample unusable for the mapping")
+                        d.sm.disengage("engage failed: master sample unusable")
+                        decision = d.sm.update_moving_allowed()
                 cmd = law.step(tick.deadline_ns, m, js, decision.moving_allowed)
+                if law.disengage_request is not None:
+                    log.warning("disengaged", reason=law.disengage_request)
+                    d.sm.disengage(law.disengage_request)
+                    law.disengage_request = None
                 sent = d.arm.write_command(cmd)
                 law.sent(sent)
                 d.ch.commands.publish(sent)
