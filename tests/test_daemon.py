@@ -143,6 +143,33 @@ class TestDaemonEndToEnd:
         assert daemon.call("enable")["state"] == "enabled"
         daemon.wait_status(lambda s: s["daemon"]["state"] == "teleop", 20.0, "re-engage on press")
 
+    def test_teleopctl_calibrate_with_progress(self, daemon: Daemon) -> None:
+        """teleopctl calibrate runs the arc from ENABLED, shows progress, saves a new file."""
+        before = (daemon.state / "ft_calibration.json").stat().st_mtime
+        assert daemon.call("disable")["state"] == "idle"
+        assert daemon.call("enable")["state"] == "enabled"
+        out = subprocess.run([sys.executable, "-m", "teleopd.ctl.cli", "--connect",
+                              daemon.endpoint, "--prefix", PREFIX, "calibrate"],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stdout + out.stderr
+        bars = [ln for ln in out.stdout.splitlines() if ln.startswith("[")]
+        assert any("sweep" in b for b in bars) and any("100.0%" in b for b in bars)
+        result = json.loads(out.stdout[out.stdout.index("\n{") + 1:])
+        assert result["ok"] is True and result["weight_n"] == pytest.approx(14.67, rel=0.02)
+        assert (daemon.state / "ft_calibration.json").stat().st_mtime > before
+        assert (daemon.state / "ft_calibration.json.prev").exists()
+        st = daemon.call("status")
+        assert st["daemon"]["state"] in ("enabled", "teleop")
+
+    def test_calibrate_refused_while_teleoperating(self, daemon: Daemon) -> None:
+        """The arc never starts in the middle of teleoperation."""
+        daemon.wait_status(lambda s: s["daemon"]["state"] == "teleop", 20.0, "teleop")
+        out = subprocess.run([sys.executable, "-m", "teleopd.ctl.cli", "--connect",
+                              daemon.endpoint, "--prefix", PREFIX, "calibrate"],
+                             capture_output=True, text=True, timeout=30)
+        assert out.returncode == 1
+        assert "cannot calibrate in state teleop" in out.stderr
+
     def test_sigterm_clean_exit(self, daemon: Daemon) -> None:
         """SIGTERM: motion stopped first, devices closed, exit code 0 within 2 s."""
         t0 = time.monotonic()
