@@ -44,10 +44,10 @@ class RatesConfig(_Strict):
     feedback_hz: float = pydantic.Field(100.0, gt=0, le=1000)
     status_period_s: float = pydantic.Field(1.0, gt=0)
     ticker_backend: Literal["auto", "timerfd", "sleep"] = "auto"
-    # Busy-wait before each deadline (s): trims wake-up lateness but costs that much CPU per
-    # tick and holds the GIL; with five tasks and the simulators in one process it does more
-    # harm than good, so the daemon uses pure timerfd wake-ups by default.
-    ticker_spin_s: float = pydantic.Field(0.0, ge=0, le=0.001)
+    # Busy-wait before each deadline (s): wake-up p99 ~0.15-0.2 ms instead of ~0.35-0.5 ms at
+    # 1 kHz (bench/bench_ticker.py) for that much CPU per tick.  The simulated rig, where the
+    # device simulators share the process and its GIL, turns it off (teleopd/data/sim.toml).
+    ticker_spin_s: float = pydantic.Field(0.0002, ge=0, le=0.001)
 
 
 class SupervisionConfig(_Strict):
