@@ -15,7 +15,6 @@ original stamp shows its age) for ``hold_last_good_s`` with a WARN health, then
 
 from __future__ import annotations
 
-import collections
 import math
 import time
 from typing import Any, ClassVar
@@ -25,6 +24,7 @@ import serial
 import structlog
 
 from teleopd.drivers import ds18b20_line as line
+from teleopd.drivers._throttle import Throttle
 from teleopd.drivers.base import DriverConfig, DriverContext, Health, HealthLevel
 from teleopd.drivers.thermometer import ThermometerDriver
 from teleopd.errors import DriverError
@@ -52,23 +52,6 @@ class ArduinoDs18b20Config(DriverConfig):
     reopen_interval_s: float = pydantic.Field(1.0, gt=0)
 
 
-class _Throttle:
-    """First event of a kind logs at once, later ones at most every ``interval_s`` with a count."""
-
-    def __init__(self, interval_s: float = 1.0) -> None:
-        self._interval = interval_s
-        self._last: dict[str, float] = {}
-        self._suppressed: collections.Counter[str] = collections.Counter()
-
-    def take(self, key: str, now: float) -> int | None:
-        last = self._last.get(key)
-        if last is not None and now - last < self._interval:
-            self._suppressed[key] += 1
-            return None
-        self._last[key] = now
-        return self._suppressed.pop(key, 0)
-
-
 _COUNTERS = ("lines", "good", "repeats", "garbage", "overlong", "checksum", "power_on_85",
              "disconnected_127", "bus_crc", "conversion_timeout", "implausible", "stale_repeat",
              "repeat_rejected", "seq_gaps", "lines_lost", "silences", "banners", "io_errors", "reopens", "held",
@@ -92,7 +75,7 @@ class ArduinoDs18b20(ThermometerDriver):
         self._buf = bytearray()
         self._discarding = False
         self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
-        self._throttle = _Throttle()
+        self._throttle = Throttle()
         self._seq = 0
         self._dev_seq: int | None = None
         self._newest: Temperature | None = None

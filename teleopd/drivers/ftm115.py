@@ -26,6 +26,7 @@ import pydantic
 import structlog
 
 from teleopd.drivers import ftm115_codec as codec
+from teleopd.drivers._throttle import Throttle
 from teleopd.drivers.base import DriverConfig, DriverContext, Health, HealthLevel
 from teleopd.drivers.ft import ForceTorqueDriver
 from teleopd.errors import DriverError
@@ -54,24 +55,6 @@ class Ftm115Config(DriverConfig):
     rx_queue_size: int = pydantic.Field(512, ge=16)  # virtual bus only: bounded receive queue
 
 
-class _Throttle:
-    """First event of a kind logs at once, later ones at most every ``interval_s`` with a count."""
-
-    def __init__(self, interval_s: float = 1.0) -> None:
-        self._interval = interval_s
-        self._last: dict[str, float] = {}
-        self._suppressed: collections.Counter[str] = collections.Counter()
-
-    def take(self, key: str, now: float) -> int | None:
-        """Suppressed count since the last log when this event should be logged, else None."""
-        last = self._last.get(key)
-        if last is not None and now - last < self._interval:
-            self._suppressed[key] += 1
-            return None
-        self._last[key] = now
-        return self._suppressed.pop(key, 0)
-
-
 _COUNTERS = ("polls", "samples", "timeouts", "decode_errors", "error_frames", "saturations",
              "incomplete", "out_of_order", "foreign_frames", "send_errors", "recv_errors",
              "unread_overwritten", "status_errors")
@@ -93,7 +76,7 @@ class Ftm115(ForceTorqueDriver):
         self.serial: str | None = None
         self.firmware: tuple[int, int, int] | None = None
         self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
-        self._throttle = _Throttle()
+        self._throttle = Throttle()
         self._seq = 0
         b = config.base_id
         self._id_sg = codec.can_id(b, codec.Opcode.READ_SG)
