@@ -107,7 +107,7 @@ async def _round_trip(n: int) -> tuple[float, float, float]:
         t0 = time.perf_counter()
         while got < n:
             drv.poll()
-            while (s := drv.read()) is None:
+            while drv.read() is None:
                 await asyncio.sleep(0)
             got += 1
         rate_drv = n / (time.perf_counter() - t0)

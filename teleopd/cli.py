@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from teleopd import __version__
-from teleopd.errors import ConfigError, TeleopError
+from teleopd.errors import TeleopError
 
 EXIT_CONFIG = 2          # check-config: invalid file
 EXIT_RUN_CONFIG = 78     # run: EX_CONFIG; the unit's RestartPreventExitStatus stops restart loops

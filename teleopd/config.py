@@ -152,6 +152,12 @@ def validate(data: dict[str, Any], source: str = "<config>") -> Config:
             sections[key] = _section_class(key).model_validate(getattr(root, key))
         except pydantic.ValidationError as exc:
             raise ConfigError(f"{source}: " + format_validation_error(exc, prefix=key)) from exc
+    if root.sim is None and getattr(sections["ft_pipeline"], "calibrate_if_missing", False):
+        raise ConfigError(f"{source}: ft_pipeline.calibrate_if_missing = true: only allowed on the "
+                          "simulated rig ([sim]); on a real arm the operator starts the arc")
+    if root.sim is None and root.safety.auto_enable:
+        raise ConfigError(f"{source}: safety.auto_enable = true: only allowed on the simulated "
+                          "rig ([sim]); on a real arm the operator enables with teleopctl")
     from teleopd.drivers import registry  # late: entry points are resolved only when validating
 
     kinds = {"arm": "arm", "ft": "ft", "thermometer": "thermometer", "gripper": "gripper",

@@ -23,7 +23,7 @@ from teleopd.drivers.base import Driver, DriverContext
 from teleopd.drivers.ft import ForceTorqueDriver
 from teleopd.drivers.master import MasterLink
 from teleopd.drivers.thermometer import ThermometerDriver
-from teleopd.messages import CommandMode, Feedback, JointCommand, JointState, MasterState, Temperature, Wrench
+from teleopd.messages import Feedback, JointCommand, JointState, MasterState, Temperature, Wrench
 from teleopd.pipeline.teleop_state import TeleopStateMachine
 from teleopd.runtime.channels import Bounded, DropPolicy, Latest
 from teleopd.runtime.notify import SystemdNotifier
@@ -132,8 +132,6 @@ class Daemon:
             self.operator = SimulatedOperator(op_zenoh, zcfg.prefix, script=op.script,
                                               rate_hz=op.rate_hz, start_delay_s=op.start_delay_s)
             self.operator.start()
-        if self.root.safety.auto_enable:
-            self.sm.enable()
         log.info("rig_up", rig=self.root.rig, drivers={k: type(d).__name__ for k, d in self.drivers.items()})
 
     def safe_stop(self, reason: str, fault: bool = True) -> None:
@@ -183,7 +181,7 @@ class Daemon:
 
     # -- status --------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
-        devices = {}
+        devices: dict[str, dict[str, Any]] = {}
         for key, drv in self.drivers.items():
             sec = getattr(self.root, key)
             devices[key] = {"driver": sec.driver if sec else "?", "kind": drv.kind,

@@ -66,3 +66,17 @@ class TestErrors:
         with pytest.raises(ConfigError) as exc:
             config.loads('[master]\ndriver = "zenoh-master"\n', "t.toml")
         assert "arm = (missing)" in str(exc.value)
+
+
+class TestRealRigGuards:
+    @pytest.mark.parametrize("path", ["ft_pipeline.calibrate_if_missing", "safety.auto_enable"])
+    def test_unattended_motion_only_on_the_simulated_rig(self, path: str) -> None:
+        """Options that move or arm the rig without an operator are refused without [sim]."""
+        import tomllib
+
+        data = tomllib.loads((ROOT / "etc" / "teleopd.toml").read_text())
+        section, key = path.split(".")
+        data.setdefault(section, {})[key] = True
+        with pytest.raises(ConfigError) as exc:
+            config.validate(data, "rig.toml")
+        assert path in str(exc.value) and "simulated rig" in str(exc.value)

@@ -96,7 +96,7 @@ class TestDaemonEndToEnd:
     def test_calibrates_then_engages_and_tracks(self, daemon: Daemon) -> None:
         """With no calibration on file the arc runs first; then the operator engages."""
         st = daemon.wait_status(lambda s: s["daemon"]["state"] == "teleop", 60.0, "teleop")
-        assert (daemon.state / "ft_calibration.json").exists()
+        assert (daemon.state / "ft_calibration.json").exists(), daemon.log.read_text()[-4000:]
         tasks = st["tasks"]
         for name in ("arm_control", "ft", "thermometer", "feedback"):
             assert name in tasks, name
@@ -188,8 +188,8 @@ class TestDaemonEndToEnd:
 
 def test_bad_config_names_key(tmp_path: Path) -> None:
     """check-config on a bad value exits non-zero naming the key, the value and the reason."""
-    bad = default_sim_text().replace("arm_hz", "arm_hz").replace(
-        "[safety]", "[rates]\narm_hz = -5\n\n[safety]")
+    bad = default_sim_text().replace("[rates]\n", "[rates]\narm_hz = -5\n")
+    assert "arm_hz = -5" in bad
     f = tmp_path / "bad.toml"
     f.write_text(bad)
     out = subprocess.run([sys.executable, "-m", "teleopd.cli", "check-config", str(f)],
@@ -215,8 +215,8 @@ def test_nested_option_error_names_path(tmp_path: Path) -> None:
     """A bad driver option is reported with its full key path."""
     f = tmp_path / "bad.toml"
     f.write_text(default_sim_text().replace(
-        'options = { interface = "virtual", channel = "sim:ft" }',
-        'options = { interface = "virtual", channel = "sim:ft", bitrate = "fast" }'))
+        'channel = "sim:ft", stale_after_s = 0.1 }',
+        'channel = "sim:ft", stale_after_s = 0.1, bitrate = "fast" }'))
     out = subprocess.run([sys.executable, "-m", "teleopd.cli", "check-config", str(f)],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2

@@ -41,25 +41,33 @@ def run(client: AdminClient, action: str, mode: str, wait: bool, out: TextIO,
     tty = out.isatty()
     t_end = time.monotonic() + max_s
     st: dict[str, Any] = {}
+    misses = 0
     try:
         while time.monotonic() < t_end:
             time.sleep(poll_s)
-            try:
-                st = client.call("calibrate", {"action": "status"})
+            try:   # each poll gets the full per-call budget (the first call's is spent)
+                st = client.call("calibrate", {"action": "status"}, timeout_s=client.timeout_s)
+                misses = 0
             except (NoDaemon, AdminCallError) as exc:
-                print(f"\nteleopctl: lost the daemon during calibration: {exc}", file=sys.stderr)
+                misses += 1
+                if misses < 3:   # a busy daemon may miss one poll; the arc goes on regardless
+                    continue
+                print(f"\nteleopctl: lost the daemon during calibration: {exc} (the arc is "
+                      "aborted by the daemon only on its own faults; check teleopctl status)",
+                      file=sys.stderr)
                 return 2
             phase = str(st.get("phase", "?"))
             line = _bar(float(st.get("progress", 0.0)), phase)
             print(("\r" + line) if tty else line, end="" if tty else "\n", file=out, flush=True)
-            if phase in ("done", "aborted", "none") or (phase != "fitting" and st.get("result")):
+            if phase in ("aborted", "none") or (phase == "done" and st.get("result")):
                 break
     except KeyboardInterrupt:
         print("\nteleopctl: aborting the calibration arc", file=sys.stderr)
         try:
-            client.call("calibrate", {"action": "abort"})
+            client.call("calibrate", {"action": "abort"}, timeout_s=client.timeout_s)
         except (NoDaemon, AdminCallError):
-            pass
+            print("teleopctl: the abort did not get through: run `teleopctl calibrate --abort`",
+                  file=sys.stderr)
         return 1
     print(file=out)
     res = st.get("result") or {}

@@ -124,7 +124,7 @@ class Ftm115(ForceTorqueDriver):
         if reply[0][0] != idx:
             raise DriverError(f"{self.name}: sensor echoed calibration {reply[0][0]}, asked {idx}")
         rows: list[tuple[float, ...]] = []
-        parts = [(codec.Opcode.READ_MATRIX, 8), (codec.Opcode.MATRIX_SECOND, 8),
+        parts: list[tuple[int, int]] = [(codec.Opcode.READ_MATRIX, 8), (codec.Opcode.MATRIX_SECOND, 8),
                  (codec.Opcode.MATRIX_THIRD, 8)]
         for row in range(6):
             reply = await self._request(codec.Opcode.READ_MATRIX, bytes((row,)), parts)

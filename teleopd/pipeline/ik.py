@@ -394,8 +394,9 @@ class AnalyticIk:
             return out
         for t1, t2, t3, bits, _, c1, sn1 in arms:
             wa, wb, res = self._wrist(w, c1, sn1, t2 + self._c2 * t3, seed[3] + self._off[3])
-            for sol, flip in ((wa, 0), (wb, 1)):
+            for sol in (wa, wb):
                 th = (t1, t2, t3, *sol)
+                qs: list[float | None]
                 if ignore_limits:
                     qs = [_near(t - self._off[i], seed[i]) for i, t in enumerate(th)]
                 else:
@@ -483,7 +484,7 @@ class DlsIk:
     def solve(
         self,
         target: NDArray[np.float64],
-        seed: Sequence[float],
+        seed: Sequence[float] | NDArray[np.float64],
         *,
         max_iter: int,
         tol_pos_m: float,

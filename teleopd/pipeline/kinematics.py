@@ -337,7 +337,7 @@ class PowerballKinematics:
         ]
         return [*rot, *wp]
 
-    def _clip(self, q: Sequence[float]) -> tuple[float, float, float, float, float, float]:
+    def _clip(self, q: Sequence[float] | NDArray[np.float64]) -> tuple[float, float, float, float, float, float]:
         return tuple(  # type: ignore[return-value]
             min(max(float(v), lo), hi) for v, lo, hi in zip(q, self.q_min, self.q_max, strict=True)
         )

@@ -16,7 +16,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, model_validator
 
 from teleopd.pipeline.kinematics import TransformConfig
 
@@ -201,7 +201,8 @@ class CartesianMapper:
         """
         return self._scale * (self._r_ms @ dp_master)
 
-    def __call__(self, position: Sequence[float], quaternion: Sequence[float]) -> NDArray[np.float64]:
+    def __call__(self, position: Sequence[float] | NDArray[np.float64],
+                 quaternion: Sequence[float]) -> NDArray[np.float64]:
         """
         Slave tool target for a master EE pose (position m, quaternion w,x,y,z).
         """

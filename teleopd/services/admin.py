@@ -241,7 +241,7 @@ class AdminService:
 
 def _arguments(query: zenoh.Query) -> dict[str, str]:
     """Selector parameters, updated with a JSON object payload (values as strings)."""
-    args = {k: v for k, v in query.parameters}  # noqa: C416 - Parameters iterates as pairs
+    args = {k: v for k, v in query.parameters}  # type: ignore[attr-defined]  # noqa: C416 - pairs
     if query.payload is not None:
         raw = query.payload.to_bytes()
         if raw:

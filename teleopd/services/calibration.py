@@ -43,7 +43,9 @@ class CalibrationJob:
         self.routine = routine
         self.temps: list[float] = []
         self.result: dict[str, Any] = {}
-        self.finishing = False
+        self.finishing = False     # fit and save running in a worker thread
+        self.fit_started = False
+        self.closed = False        # the state machine has left CALIBRATING for this job
 
 
 def _state_dir(d: Daemon) -> Path:
@@ -59,7 +61,7 @@ def start(d: Daemon, params: dict[str, str]) -> dict[str, Any]:
     if law is None or pipe is None or d.ft is None:
         return {"ok": False, "error": "no force-torque sensor configured"}
     job: CalibrationJob | None = getattr(d, "calibration_job", None)
-    if job is not None and (job.routine.active or job.finishing):
+    if job is not None and not job.closed:
         return {"ok": False, "error": "a calibration is already running"}
     mode = params.get("mode", "full")
     if mode not in ("full", "thermal"):
@@ -96,20 +98,26 @@ def status(d: Daemon) -> dict[str, Any]:
     if job is None:
         return {"ok": True, "phase": "none"}
     r = job.routine
-    return {"ok": True, "phase": "fitting" if job.finishing else r.phase.value,
+    phase = "fitting" if (job.fit_started and not job.closed) else r.phase.value
+    return {"ok": True, "phase": phase,
             "progress": round(r.progress, 3), "mode": job.mode, "reason": r.reason,
             "result": job.result}
 
 
-def on_tick(d: Daemon, law: ArmLaw, js: JointState) -> None:
-    """Per tick while a routine exists: record, and hand the finished arc to a worker."""
+def on_tick(d: Daemon, law: ArmLaw, js: JointState | None) -> None:
+    """
+    Per arm tick while a job exists (arm-control task: the one writer of the state machine).
+
+    The rig stays CALIBRATING, arm holding, until the fit is saved and applied, so the operator
+    never teleoperates on a half-made calibration.
+    """
     job: CalibrationJob | None = getattr(d, "calibration_job", None)
-    r = law.routine
-    if job is None or r is None:
+    if job is None or job.closed:
         return
+    r = job.routine
     if r.active and d.ft is not None and d.ft.health().faults:
         r.abort("F/T sensor fault: " + ", ".join(d.ft.health().faults))
-    if r.phase is Phase.SWEEP:
+    if r.phase is Phase.SWEEP and js is not None:
         pipe = d.ft_pipeline  # type: ignore[attr-defined]
         fresh = (time.monotonic_ns() - pipe.last_raw_t_ns) * 1e-9 <= d.root.safety.wrench_max_age_s
         r.record(js.position, pipe.last_raw_flange, pipe.kin.fk_sensor(js.position), fresh)
@@ -119,13 +127,18 @@ def on_tick(d: Daemon, law: ArmLaw, js: JointState) -> None:
     elif r.phase is Phase.ABORTED:
         law.routine = None
         job.result = {"ok": False, "error": r.reason}
+        job.closed = True
         d.sm.finish_calibration(f"calibration aborted: {r.reason}")
         log.warning("calibration_aborted", reason=r.reason)
-    elif r.phase is Phase.DONE and not job.finishing:
-        job.finishing = True
+    elif r.phase is Phase.DONE and not job.fit_started:
+        job.fit_started = job.finishing = True
         law.routine = None
-        d.sm.finish_calibration("calibration arc done")
         asyncio.get_running_loop().create_task(_finish(d, job), name="calibration-fit")
+    elif job.fit_started and not job.finishing:
+        job.closed = True
+        ok = bool(job.result.get("ok"))
+        d.sm.finish_calibration("calibrated" if ok else
+                                f"calibration failed: {job.result.get('error', '?')}")
 
 
 async def _finish(d: Daemon, job: CalibrationJob) -> None:
@@ -143,8 +156,9 @@ async def _finish(d: Daemon, job: CalibrationJob) -> None:
             d.ft_pipeline.set_calibration(res.pop("calibration"))  # type: ignore[attr-defined]
         job.result = res
         log.info("calibration_done", **{k: v for k, v in res.items() if k != "thermal"})
-        if "report" in res:
-            await _report(res["file"], res["report"])
+        if "report" in res:   # plots in the background: the rig does not wait for them
+            asyncio.get_running_loop().create_task(_report(res["file"], res["report"]),
+                                                   name="calibration-report")
     except Exception as exc:  # noqa: BLE001 - reported to the operator, calibration unchanged
         job.result = {"ok": False, "error": f"fit failed: {exc!r}"}
         log.error("calibration_failed", error=repr(exc))

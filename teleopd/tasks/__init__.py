@@ -24,6 +24,6 @@ def build_tasks(d: Daemon) -> list[tuple[str, Callable[[], Awaitable[None]]]]:
     if d.ft is not None:
         tasks.append(("ft", ft_acquisition.make(d)))
         tasks.append(("feedback", feedback.make(d)))
-        tasks.append(("startup", startup.make(d)))
+    tasks.append(("startup", startup.make(d)))
     tasks.extend(d.extra_tasks)
     return tasks

@@ -65,8 +65,8 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
                 sent = d.arm.write_command(cmd)
                 law.sent(sent)
                 d.ch.commands.publish(sent)
-                if law.routine is not None and js is not None:
-                    calibration.on_tick(d, law, js.value)
+                if getattr(d, "calibration_job", None) is not None:
+                    calibration.on_tick(d, law, js.value if js is not None else None)
                 ticker.record_step(time.perf_counter_ns() - t0)
         finally:
             d.arm.stop_motion()

@@ -10,7 +10,6 @@ from typing import Any
 
 import msgspec
 import pytest
-import zenoh
 
 from teleopd.drivers.base import DriverContext, HealthLevel
 from teleopd.drivers.zenoh_master import FAULT_ABSENT, FAULT_STALE, ZenohMaster, ZenohMasterConfig

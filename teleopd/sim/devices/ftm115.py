@@ -180,7 +180,7 @@ class Ftm115Simulator:
         """The simulated bias (N, N·m) at a temperature (for tests and docs)."""
         return self._bias(temperature_c)
 
-    def wrench_to_gauges(self, wrench: Sequence[float]) -> tuple[codec.Gauges, bool]:
+    def wrench_to_gauges(self, wrench: Sequence[float] | np.ndarray) -> tuple[codec.Gauges, bool]:
         """Gauges the sensor reports for a wrench (N, N·m, SENSOR); True when saturated."""
         raw = self._inverse @ np.asarray(wrench, dtype=float)
         g = tuple(codec.clamp_int16(float(v)) for v in raw)
