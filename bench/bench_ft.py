@@ -4,8 +4,10 @@ F/T pipeline benchmark (issue #5, item 7).
     .venv/bin/python bench/bench_ft.py [--samples N] [--quick]
 
 Prints:
-1. cost per sample of the whole pipeline, gauges -> FtConversion -> filter -> Compensation
-   (p50 / mean / p99, target <= 15 µs), for the thesis and the adaptive filter, and per stage;
+1. cost per sample of the whole pipeline as the daemon runs it, ``FtPipeline.__call__``:
+   gauges -> wrench -> filter -> sensor orientation (FK) -> compensation -> Wrench message
+   (p50 / mean / p99, target <= 15 µs), for the thesis and the adaptive filter, with the joint
+   state at the daemon's 250 Hz and, worst case, new every sample; then per stage;
 2. the vibration (deviation from a 0.5 s centred moving average, std) on the dynamic period
    (30 s on) of KalmanFiltering/thesis_dynamic_calib.csv: raw, thesis filter, adaptive filter;
 3. the 63 % rise time of a 10 N / 1 N·m contact step for both filters, in the same run:
@@ -28,8 +30,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from teleopd.messages import FtRaw, JointCommand, JointState, Temperature
 from teleopd.pipeline.compensation import Compensation
 from teleopd.pipeline.ft_calibration import FtConversion
+from teleopd.pipeline.ft_stage import FtPipeline, FtPipelineConfig
 from teleopd.pipeline.gravity_fit import fit_arc
 from teleopd.pipeline.kalman import (
     AdaptiveKalman,
@@ -38,6 +42,7 @@ from teleopd.pipeline.kalman import (
     run_filter,
     vibration,
 )
+from teleopd.pipeline.kinematics import KinematicsConfig, PowerballKinematics
 from tests import thesis_data
 
 RATE = thesis_data.FT_RATE_HZ
@@ -81,47 +86,59 @@ def calibration_arc() -> np.ndarray:
 
 def bench_cost(z: np.ndarray, n: int) -> None:
     """
-    Time the whole pipeline per sample on gauges synthesised from the recording.
+    Time the daemon's F/T stage, ``FtPipeline.__call__``, per sample on gauges synthesised from
+    the recording: FtRaw -> wrench -> filter -> sensor orientation (FK) -> bias, gravity and
+    thermal compensation -> base-frame Wrench message.
     """
     rng = np.random.default_rng(1)
     matrix = np.eye(6) * 1e6 + rng.normal(0.0, 5e4, (6, 6))  # ATI-like, well conditioned
     counts = 1e6
     gauges_f = np.linalg.solve(matrix, (z[:n] * counts).T).T * 50.0
     gauges = [tuple(int(v) for v in row) for row in np.clip(np.round(gauges_f), -32768, 32767)]
+    per_count = tuple(tuple(float(v) / counts for v in row) for row in matrix)
     cal = fit_arc(calibration_arc(), tool="bench")
-    assert cal.arc is not None
-    poses = [tuple(map(tuple, cal.arc.orientation(float(x)).tolist()))
-             for x in np.linspace(-2.4, 2.4, 64)]
-    print(f"\n1. cost per sample, whole pipeline (gauges -> wrench -> filter -> base-frame "
-          f"contact), {n} samples, target <= 15 µs")
-    for name, cls in (("thesis", ThesisKalman), ("adaptive", AdaptiveKalman)):
-        conv, filt, comp = FtConversion(matrix, counts, counts), cls(), Compensation(cal)
-        hint: float | None = None if name == "thesis" else 0.3
-        ts = np.empty(n, dtype=np.int64)
-        pc = time.perf_counter_ns
-        for k in range(n):
-            g = gauges[k]
-            r = poses[k & 63]
-            t0 = pc()
-            w, sat = conv(g)
-            y = filt(w, hint)
-            out = comp(y, r, 31.5)
-            ts[k] = pc() - t0
-        us = ts[n // 10:] / 1e3
-        print(f"   {name:8s} p50 {np.median(us):5.2f} µs  mean {us.mean():5.2f} µs  "
-              f"p99 {np.percentile(us, 99):5.2f} µs  max {us.max():6.1f} µs")
-        del out, sat
+    kin = PowerballKinematics(KinematicsConfig())
+    now = time.monotonic_ns()
+    raws = [FtRaw(t_ns=now + k, seq=k, gauges=g) for k, g in enumerate(gauges)]  # type: ignore[arg-type]
+    qs = np.column_stack([np.zeros(64), np.linspace(-0.5, 0.5, 64), np.full(64, 0.6),
+                          np.zeros(64), np.linspace(-2.4, 2.4, 64), np.zeros(64)])
+    joints = [JointState(t_ns=now + k, seq=k, position=tuple(q), velocity=(0.0,) * 6)  # type: ignore[arg-type]
+              for k, q in enumerate(qs.tolist())]
+    cmds = [JointCommand(t_ns=now + k * 4_000_000, seq=k, velocity=(0.01 * (k & 7),) * 6)
+            for k in range(64)]
+    temp = Temperature(t_ns=now, seq=1, celsius=31.5)
+    print(f"\n1. cost per sample of the whole pipeline (FtPipeline: gauges -> wrench -> filter -> "
+          f"sensor FK -> compensation -> Wrench), {n} samples, target <= 15 µs")
+    pc = time.perf_counter_ns
+    for name in ("thesis", "adaptive"):
+        for label, div in (("joints 250 Hz, F/T 500 Hz (daemon)", 2), ("new joint state every sample", 1)):
+            pipe = FtPipeline(FtPipelineConfig(filter=name), per_count, kin, cal)  # type: ignore[arg-type]
+            ts = np.empty(n, dtype=np.int64)
+            out = None
+            for k in range(n):
+                raw, js, cmd = raws[k], joints[(k // div) & 63], cmds[(k // 2) & 63]
+                t0 = pc()
+                out = pipe(raw, js, temp, cmd)
+                ts[k] = pc() - t0
+            assert out is not None and out.compensated
+            us = ts[n // 10:] / 1e3
+            print(f"   {name:8s} {label:36s} p50 {np.median(us):5.2f} µs  mean {us.mean():5.2f} µs  "
+                  f"p99 {np.percentile(us, 99):5.2f} µs  max {us.max():6.1f} µs")
     conv, filt, comp = FtConversion(matrix, counts, counts), AdaptiveKalman(), Compensation(cal)
     w, _ = conv(gauges[0])
     y = filt(w, None)
-    pose_np = np.eye(4)
-    pose_np[:3, :3] = np.asarray(poses[5])
+    q5 = tuple(qs[5].tolist())
+    rot = kin.sensor_rotation(q5)
+    pose_np = kin.fk_sensor(q5)
     thk = ThesisKalman()
     thk(w, None)
+    print("   per stage:")
     for label, fn in (("FtConversion", lambda: conv(gauges[0])),
                       ("ThesisKalman", lambda: thk(w, None)),
                       ("AdaptiveKalman", lambda: filt(w, 0.3)),
-                      ("Compensation (tuple R)", lambda: comp(y, poses[5], 31.5)),
+                      ("sensor_rotation (float FK)", lambda: kin.sensor_rotation(q5)),
+                      ("fk_sensor (numpy 4x4 FK)", lambda: kin.fk_sensor(q5)),
+                      ("Compensation (tuple R)", lambda: comp(y, rot, 31.5)),
                       ("Compensation (4x4 ndarray)", lambda: comp(y, pose_np, 31.5))):
         m = 20_000
         t0 = time.perf_counter_ns()

@@ -65,6 +65,8 @@ class FtPipeline:
         self.last_raw_flange: tuple[float, ...] = (0.0,) * 6
         self.last_raw_t_ns = 0                              # acquisition time of last_raw_flange
         self.no_pose = 0
+        self._rot: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0),) * 3
+        self._rot_seq, self._rot_t_ns = -1, -1   # joint sample _rot was computed from
 
     @classmethod
     def from_daemon(cls, d: Daemon) -> FtPipeline:
@@ -102,7 +104,11 @@ class FtPipeline:
         if joints is None:
             self.no_pose += 1
             return None
-        r = self.kin.fk_sensor(joints.position)
+        if joints.seq != self._rot_seq or joints.t_ns != self._rot_t_ns:
+            # the joints arrive at the arm rate, samples at the sensor rate: one FK per joint sample
+            self._rot = self.kin.sensor_rotation(joints.position)
+            self._rot_seq, self._rot_t_ns = joints.seq, joints.t_ns
+        r = self._rot
         temp_c = None
         if temperature is not None and temperature.valid and (
                 time.monotonic_ns() - temperature.t_ns) * 1e-9 <= self.cfg.temperature_max_age_s:

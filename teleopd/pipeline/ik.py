@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 TAU = 2.0 * math.pi
 _EPS_AXIS = 1e-9  # |cos| or |sin| of a DH twist below this counts as exactly 0 (structure test)
 _EPS_SING = 1e-9  # wrist: |sin q5| below this; shoulder: wrist centre this close to axis 1 (m)
+_BOX_SHRINK = 1.0 - 1e-9  # continuity box a hair inside ±box, so (q0 - box) rounding never exceeds box
 
 
 class IkStatus(enum.Enum):
@@ -505,7 +506,8 @@ class DlsIk:
         lo, hi = self._lo, self._hi
         q0 = np.clip(np.asarray(seed, dtype=float), lo, hi)
         if box is not None:
-            lo, hi = np.maximum(lo, q0 - box), np.minimum(hi, q0 + box)
+            b = box * _BOX_SHRINK
+            lo, hi = np.maximum(lo, q0 - b), np.minimum(hi, q0 + b)
         q = q0
         t, jac = self._fk_jac(q)
         e = pose_error(target, t) * self._w
@@ -565,7 +567,8 @@ class DlsIk:
             (q, position residual [m], rotation residual [rad]).
         """
         q0 = np.clip(np.asarray(seed, dtype=float), self._lo, self._hi)
-        lo, hi = np.maximum(self._lo, q0 - box), np.minimum(self._hi, q0 + box)
+        b = box * _BOX_SHRINK
+        lo, hi = np.maximum(self._lo, q0 - b), np.minimum(self._hi, q0 + b)
         q = q0
         lam2 = damping_m * damping_m * np.eye(6)
         t, jac = self._fk_jac(q)

@@ -226,6 +226,9 @@ class PowerballKinematics:
         self._base = cfg.base.matrix()
         self._tool = cfg.tool.matrix()
         self._sensor = cfg.sensor.matrix()
+        self._rot_rows = tuple((off, math.cos(al), math.sin(al)) for _, al, _, off in self._rows)
+        self._base_r = tuple(tuple(float(v) for v in row) for row in self._base[:3, :3])
+        self._sensor_r = tuple(tuple(float(v) for v in row) for row in self._sensor[:3, :3])
         self._base_id = _is_identity(self._base)
         self._tool_id = _is_identity(self._tool)
         self._base_inv = _inv(self._base)
@@ -282,6 +285,31 @@ class PowerballKinematics:
         F/T sensor frame in the base frame, 4x4 (gravity compensation needs its orientation).
         """
         return self._frames(q)[-1] @ self._sensor
+
+    def sensor_rotation(self, q: Sequence[float]) -> tuple[tuple[float, float, float], ...]:
+        """
+        Rotation of the F/T sensor frame in the base frame, 3x3 rows: :meth:`fk_sensor`'s
+        orientation in plain floats, ~5x cheaper, because the F/T chain needs it every sample.
+        """
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._base_r
+        for (off, ca, sa), qi in zip(self._rot_rows, q, strict=True):
+            th = qi + off
+            c, s = math.cos(th), math.sin(th)
+            # R · Rz(θ): columns 0 and 1 rotate
+            r00, r01 = c * r00 + s * r01, c * r01 - s * r00
+            r10, r11 = c * r10 + s * r11, c * r11 - s * r10
+            r20, r21 = c * r20 + s * r21, c * r21 - s * r20
+            # R · Rx(α): columns 1 and 2 rotate
+            r01, r02 = ca * r01 + sa * r02, ca * r02 - sa * r01
+            r11, r12 = ca * r11 + sa * r12, ca * r12 - sa * r11
+            r21, r22 = ca * r21 + sa * r22, ca * r22 - sa * r21
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._sensor_r
+        return ((r00 * a00 + r01 * a10 + r02 * a20, r00 * a01 + r01 * a11 + r02 * a21,
+                 r00 * a02 + r01 * a12 + r02 * a22),
+                (r10 * a00 + r11 * a10 + r12 * a20, r10 * a01 + r11 * a11 + r12 * a21,
+                 r10 * a02 + r11 * a12 + r12 * a22),
+                (r20 * a00 + r21 * a10 + r22 * a20, r20 * a01 + r21 * a11 + r22 * a21,
+                 r20 * a02 + r21 * a12 + r22 * a22))
 
     def fk_jacobian(
         self, q: Sequence[float] | NDArray[np.float64]

@@ -1,6 +1,7 @@
 """
-Thermometer at 100 Hz: newest valid temperature into its channel (hold-last-good lives in the
-driver, which knows the line protocol's status codes).
+Thermometer at 100 Hz: newest temperature into its channel.  Hold-last-good and the timeout
+after which it turns invalid live in the driver, which knows the line protocol's status codes;
+the F/T chain additionally ignores a temperature older than ``ft_pipeline.temperature_max_age_s``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,11 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
             async for _tick in ticker:
                 t0 = time.perf_counter_ns()
                 temp = th.read()
-                if temp is not None:
+                prev = d.ch.temperature.peek()
+                # the driver repeats its held value: publish only new samples (or a change of
+                # validity), so the channel's age is the age of the reading
+                if temp is not None and (prev is None or temp.seq != prev.seq
+                                         or temp.valid != prev.valid):
                     d.ch.temperature.publish(temp)
                 ticker.record_step(time.perf_counter_ns() - t0)
         finally:

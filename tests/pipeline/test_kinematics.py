@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from teleopd.pipeline import kinematics as kin
@@ -68,6 +68,14 @@ class TestForwardKinematics:
         expected = base.matrix() @ kin.fk(q) @ tool.matrix()
         assert np.allclose(m.fk(q), expected, atol=1e-12)
         assert np.allclose(m.fk_flange(q), base.matrix() @ kin.fk(q), atol=1e-12)
+
+    def test_sensor_rotation_matches_fk_sensor(self) -> None:
+        """The plain-float sensor rotation the F/T chain uses is fk_sensor's, base and mount included."""
+        base = TransformConfig(xyz=(0.1, -0.2, 0.8), rpy=(math.pi, 0.2, 0.3))
+        sensor = TransformConfig(xyz=(0.0, 0.0, 0.03), rpy=(0.1, -0.3, 2.322))
+        m = PowerballKinematics(KinematicsConfig(base=base, sensor=sensor))
+        for q in np.random.default_rng(5).uniform(LO, HI, size=(200, 6)):
+            assert np.allclose(m.sensor_rotation(tuple(q)), m.fk_sensor(q)[:3, :3], atol=1e-12)
 
     def test_rpy_is_urdf_convention(self) -> None:
         """rpy = (r, p, y) gives Rz(y)·Ry(p)·Rx(r)."""
@@ -344,6 +352,7 @@ class TestSingularPaths:
 
     @settings(max_examples=25, deadline=None)
     @given(st.floats(0.0005, 0.05), st.floats(0.0, 2 * math.pi), st.lists(joint, min_size=6, max_size=6))
+    @example(0.03125, 1.5, [0.0, 0.0, 0.0, 1.0, 0.0, 1.0])  # box edge rounding once gave 0.2 + 2e-16
     def test_near_miss_is_bounded_or_reported(self, miss: float, phase: float, a: list[float]) -> None:
         """Poses passing *near* a wrist singularity: each step <= max_step_rad unless reported."""
         qa = np.array(a) * 1.5
