@@ -161,6 +161,40 @@ class TestDaemonEndToEnd:
         st = daemon.call("status")
         assert st["daemon"]["state"] in ("enabled", "teleop")
 
+    def _teleopctl_calibrate(self, daemon: Daemon, *flags: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "teleopd.ctl.cli", "--connect",
+                               daemon.endpoint, "--prefix", PREFIX, "calibrate", *flags],
+                              capture_output=True, text=True, timeout=90)
+
+    def test_rebias_in_known_pose(self, daemon: Daemon) -> None:
+        """--rebias: to the calibration pose, average, back; a new file, the previous one kept."""
+        assert daemon.call("disable")["state"] == "idle"
+        assert daemon.call("enable")["state"] == "enabled"
+        before = (daemon.state / "ft_calibration.json").read_bytes()
+        out = self._teleopctl_calibrate(daemon, "--rebias")
+        assert out.returncode == 0, out.stdout + out.stderr
+        result = json.loads(out.stdout[out.stdout.index("\n{") + 1:])
+        assert result["ok"] is True and result["mode"] == "rebias"
+        assert result["bias_change_n"] < 1.0 and result["samples"] >= 50
+        assert (daemon.state / "ft_calibration.json.prev").read_bytes() == before
+        assert (daemon.state / "ft_calibration.json").read_bytes() != before
+        daemon.wait_status(lambda s: s["daemon"]["state"] in ("enabled", "teleop"), 5.0,
+                           "enabled after the re-bias")
+
+    def test_rebias_here_refused_in_contact(self, daemon: Daemon) -> None:
+        """A re-bias while the tool presses on the surface would hide the contact: refused."""
+        daemon.wait_status(lambda s: s["control"].get("contact_force_n", 0.0) > 20.0, 30.0,
+                           "pressing on the surface")
+        assert daemon.call("disable")["state"] == "idle"   # the arm stops where it is: pressing
+        assert daemon.call("enable")["state"] == "enabled"
+        before = (daemon.state / "ft_calibration.json").read_bytes()
+        out = self._teleopctl_calibrate(daemon, "--rebias-here")
+        assert out.returncode == 1, out.stdout + out.stderr
+        assert "touching something" in out.stdout, out.stdout
+        assert (daemon.state / "ft_calibration.json").read_bytes() == before
+        daemon.wait_status(lambda s: s["daemon"]["state"] in ("enabled", "teleop"), 5.0,
+                           "back to enabled after the refused re-bias")
+
     def test_calibrate_refused_while_teleoperating(self, daemon: Daemon) -> None:
         """The arc never starts in the middle of teleoperation."""
         daemon.wait_status(lambda s: s["daemon"]["state"] == "teleop", 20.0, "teleop")

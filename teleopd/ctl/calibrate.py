@@ -3,7 +3,8 @@
 
 Ctrl-C aborts the arc (the arm decelerates within its limits), so the command is safe to
 interrupt.  ``--thermal`` records one arc for the thermal model (repeat during a warm-up),
-``--thermal-fit`` fits it, ``--abort`` / ``--status`` do what they say.
+``--thermal-fit`` fits it, ``--rebias`` re-biases in the calibration pose (``--rebias-here``: where the arm stands, no
+motion), ``--abort`` / ``--status`` do what they say.
 """
 
 from __future__ import annotations
@@ -21,11 +22,14 @@ def _bar(progress: float, phase: str, width: int = 30) -> str:
     return f"[{'#' * n}{'.' * (width - n)}] {100 * progress:5.1f}% {phase:<10}"
 
 
-def run(client: AdminClient, action: str, mode: str, wait: bool, out: TextIO,
+def run(client: AdminClient, action: str, mode: str, where: str | None, wait: bool, out: TextIO,
         poll_s: float = 0.25, max_s: float = 300.0) -> int:
     """Exit codes as teleopctl: 0 done, 1 refused/failed/aborted, 2 no daemon."""
     try:
-        reply = client.call("calibrate", {"action": action, "mode": mode})
+        params = {"action": action, "mode": mode}
+        if where is not None:
+            params["where"] = where
+        reply = client.call("calibrate", params)
     except NoDaemon as exc:
         print(f"teleopctl: {exc}", file=sys.stderr)
         return 2

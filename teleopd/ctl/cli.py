@@ -59,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record one arc for the thermal model (repeat while warming up)")
     g.add_argument("--thermal-fit", action="store_true",
                    help="fit bias(T) from the recorded thermal arcs")
+    g.add_argument("--rebias", action="store_true",
+                   help="re-bias in the calibration pose (the arm goes there and back)")
+    g.add_argument("--rebias-here", action="store_true",
+                   help="re-bias where the arm stands (no motion; the tool must touch nothing)")
     g.add_argument("--abort", action="store_true", help="abort a running arc")
     g.add_argument("--status", action="store_true", help="phase and progress")
     cal.add_argument("--no-wait", action="store_true", help="start and return at once")
@@ -100,7 +104,9 @@ def main(argv: Sequence[str] | None = None, *, setup_logging: bool = True) -> in
 
             action = ("thermal-fit" if args.thermal_fit else "abort" if args.abort
                       else "status" if args.status else "start")
-            code = calibrate.run(client, action, "thermal" if args.thermal else "full",
+            mode = ("thermal" if args.thermal else "rebias" if args.rebias or args.rebias_here
+                    else "full")
+            code = calibrate.run(client, action, mode, "here" if args.rebias_here else None,
                                  not args.no_wait, sys.stdout)
         else:
             code = _run(client, name, req, args, sys.stdout)

@@ -14,7 +14,7 @@ import math
 from typing import TYPE_CHECKING, Any
 
 from teleopd.messages import JointCommand, JointState, MasterState
-from teleopd.pipeline.calibration_arc import ArcRoutine
+from teleopd.pipeline.calibration_arc import ArcRoutine, BiasHold
 from teleopd.pipeline.ik import IkStatus
 from teleopd.pipeline.joint_control import ControlConfig, ControlStep, JointController
 from teleopd.pipeline.kinematics import KinematicsConfig, PowerballKinematics
@@ -35,7 +35,7 @@ class ArmLaw:
         self.kin = kin
         self.mapper = mapper
         self.controller = controller
-        self.routine: ArcRoutine | None = None
+        self.routine: ArcRoutine | BiasHold | None = None
         self._seed: tuple[float, ...] | None = None
         self._last: ControlStep | None = None
         self._last_q: tuple[float, ...] | None = None
@@ -78,7 +78,7 @@ class ArmLaw:
         self.controller.resume()
         return True
 
-    def start_routine(self, routine: ArcRoutine) -> None:
+    def start_routine(self, routine: ArcRoutine | BiasHold) -> None:
         self.mapper.disengage()
         self.routine = routine
         self.controller.resume()

@@ -38,6 +38,14 @@ class ArcConfig(pydantic.BaseModel):
     settle_s: float = pydantic.Field(0.5, ge=0)
     tolerance_rad: float = pydantic.Field(0.01, gt=0)
     timeout_s: float = pydantic.Field(120.0, gt=0)
+    # re-bias (``teleopctl calibrate --rebias``): at rebias_pose (None: the calibration pose),
+    # or with ``--here`` where the arm stands; contact-free either way
+    rebias_pose: Vec6 | None = None
+    rebias_s: float = pydantic.Field(1.0, gt=0.1, le=30.0)        # averaging time
+    rebias_min_samples: int = pydantic.Field(50, ge=10)
+    rebias_max_motion_rad: float = pydantic.Field(0.02, gt=0)  # settling is fine, moving is not
+    rebias_max_std_n: float = pydantic.Field(2.0, gt=0)            # a steady reading
+    rebias_max_change_n: float = pydantic.Field(10.0, gt=0)        # vs the model's bias now
 
 
 class Phase(enum.StrEnum):
@@ -50,6 +58,8 @@ class Phase(enum.StrEnum):
 
 
 class ArcRoutine:
+    """The arc: approach, settle, sweep joint ``cfg.joint`` from +amplitude to -amplitude, return."""
+
     def __init__(self, cfg: ArcConfig, t0_s: float) -> None:
         self.cfg = cfg
         self.phase = Phase.APPROACH
@@ -123,14 +133,7 @@ class ArcRoutine:
         return None
 
     def _ramp(self, a: tuple[float, ...] | None, b: tuple[float, ...], dt_s: float) -> tuple[float, ...]:
-        """Straight joint-space line from a to b at the approach speed (the slowest joint sets it)."""
-        if a is None:
-            return b
-        span = max(abs(y - x) for x, y in zip(a, b, strict=True))
-        if span < 1e-9:
-            return b
-        f = min(1.0, self.cfg.approach_speed_rad_s * dt_s / span)
-        return tuple(x + f * (y - x) for x, y in zip(a, b, strict=True))
+        return _ramp(a, b, dt_s, self.cfg.approach_speed_rad_s)
 
     def check_limits(self, q_min: tuple[float, ...], q_max: tuple[float, ...]) -> str | None:
         """Why the arc cannot run within these joint limits, or None."""
@@ -180,3 +183,133 @@ class ArcRoutine:
     def samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """((N, 7) joint angle + Fx..Tz, (N, 3, 3) R_base_sensor) for ``fit_arc``."""
         return np.array(self._rows, dtype=float), np.array(self._rots, dtype=float)
+
+
+class BiasHold:
+    """
+    Re-bias in a known pose (CRF's bias update): average the contact-free sensor for
+    ``rebias_s``; FK makes the pose known, so the tool's gravity load is removed exactly and the
+    remainder is the new bias (``gravity_fit.rebias``).
+
+    ``pose`` given (the calibration pose by default): ramp there, settle, sample, ramp back, like
+    the arc.  ``pose`` None: hold where the arm stands (no motion).  Same interface as
+    :class:`ArcRoutine`; samples are taken in ``Phase.SWEEP``.
+    """
+
+    def __init__(self, cfg: ArcConfig, t0_s: float, pose: tuple[float, ...] | None) -> None:
+        self.cfg = cfg
+        self.pose = pose
+        self.phase = Phase.APPROACH if pose is not None else Phase.SETTLE
+        self.reason = ""
+        self._t0 = self._t_phase = self._t_now = t0_s
+        self._home: tuple[float, ...] | None = None
+        self._qs: list[tuple[float, ...]] = []
+        self._rows: list[tuple[float, ...]] = []
+        self._rots: list[NDArray[np.float64]] = []
+        self.stale_skipped = 0
+
+    @property
+    def sweep_done(self) -> bool:
+        return self.phase in (Phase.RETURN, Phase.DONE)
+
+    @property
+    def active(self) -> bool:
+        return self.phase in (Phase.APPROACH, Phase.SETTLE, Phase.SWEEP, Phase.RETURN)
+
+    @property
+    def progress(self) -> float:
+        if self.phase in (Phase.DONE, Phase.RETURN):
+            return 1.0
+        if self.phase is not Phase.SWEEP:
+            return 0.0
+        return min(1.0, (self._t_now - self._t_phase) / self.cfg.rebias_s)
+
+    def abort(self, reason: str) -> None:
+        if self.active:
+            self.phase, self.reason = Phase.ABORTED, reason
+
+    def check_limits(self, q_min: tuple[float, ...], q_max: tuple[float, ...]) -> str | None:
+        """Why the re-bias pose is not reachable within these limits, or None."""
+        if self.pose is None:
+            return None
+        for j, v in enumerate(self.pose):
+            if not q_min[j] + 0.05 <= v <= q_max[j] - 0.05:
+                return (f"re-bias pose joint {j + 1} = {v:.3f} rad is outside the limits "
+                        f"{q_min[j]:.3f}..{q_max[j]:.3f} minus 0.05 rad")
+        return None
+
+    def target(self, t_s: float, q: tuple[float, ...]) -> tuple[float, ...] | None:
+        """Joint target for this tick, or None when the routine is over."""
+        c = self.cfg
+        self._t_now = t_s
+        if self._home is None:
+            self._home = tuple(q)
+        hold = self.pose if self.pose is not None else self._home
+        if self.active and t_s - self._t0 > c.timeout_s:
+            self.abort(f"timed out after {c.timeout_s:.0f} s")
+        if self.phase is Phase.APPROACH:
+            if max(abs(a - b) for a, b in zip(q, hold, strict=True)) < c.tolerance_rad:
+                self.phase, self._t_phase = Phase.SETTLE, t_s
+                return hold
+            return _ramp(self._home, hold, t_s - self._t0, c.approach_speed_rad_s)
+        if self.phase is Phase.SETTLE:
+            if t_s - self._t_phase >= c.settle_s:
+                self.phase, self._t_phase = Phase.SWEEP, t_s
+            return hold
+        if self.phase is Phase.SWEEP:
+            if t_s - self._t_phase >= c.rebias_s:
+                if self.pose is None:
+                    self.phase = Phase.DONE
+                    return None
+                self.phase, self._t_phase = Phase.RETURN, t_s
+            return hold
+        if self.phase is Phase.RETURN:
+            if max(abs(a - b) for a, b in zip(q, self._home, strict=True)) < c.tolerance_rad:
+                self.phase = Phase.DONE
+                return None
+            return _ramp(hold, self._home, t_s - self._t_phase, c.approach_speed_rad_s)
+        return None
+
+    def record(self, q: tuple[float, ...], wrench: tuple[float, ...],
+               rotation: NDArray[np.float64], fresh: bool = True) -> None:
+        if self.phase is not Phase.SWEEP:
+            return
+        if not fresh or not all(math.isfinite(x) for x in wrench):
+            self.stale_skipped += 1
+            return
+        self._qs.append(tuple(q))
+        self._rows.append((q[self.cfg.joint], *wrench))
+        self._rots.append(np.asarray(rotation, dtype=float)[:3, :3].copy())
+
+    def validate(self) -> str | None:
+        """Why the reading must not become the bias, or None."""
+        c = self.cfg
+        if len(self._rows) < c.rebias_min_samples:
+            return (f"only {len(self._rows)} fresh samples (need {c.rebias_min_samples}); "
+                    f"{self.stale_skipped} stale")
+        motion = float(np.max(np.ptp(np.array(self._qs), axis=0)))
+        if motion > c.rebias_max_motion_rad:
+            return f"the arm moved {motion:.4f} rad during the re-bias"
+        rows = np.array(self._rows, dtype=float)
+        std = float(np.max(np.std(rows[:, 1:4], axis=0)))
+        if std > c.rebias_max_std_n:
+            return f"the force reading is not steady (std {std:.2f} N): vibration or contact?"
+        if len(np.unique(np.round(rows[:, 1:], 6), axis=0)) < 2:
+            return "the wrench reading does not change at all: sensor frozen?"
+        return None
+
+    def samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """((N, 7) joint angle + Fx..Tz, (N, 3, 3) R_base_sensor)."""
+        return np.array(self._rows, dtype=float), np.array(self._rots, dtype=float)
+
+
+def _ramp(a: tuple[float, ...] | None, b: tuple[float, ...], dt_s: float,
+          speed_rad_s: float) -> tuple[float, ...]:
+    """Straight joint-space line from a to b at ``speed_rad_s`` (the slowest joint sets it)."""
+    if a is None:
+        return b
+    span = max(abs(y - x) for x, y in zip(a, b, strict=True))
+    if span < 1e-9:
+        return b
+    f = min(1.0, speed_rad_s * dt_s / span)
+    return tuple(x + f * (y - x) for x, y in zip(a, b, strict=True))

@@ -370,14 +370,20 @@ def rebias(
 
     Args:
         calibration: the current calibration (weight, lever arm, gains are kept).
-        wrench_mean: mean reading (6,) in the calibration's frame, unfiltered units.
-        r_base_sensor: orientation of that frame in the base frame (3x3).
+        wrench_mean: mean reading (6,) in the calibration's frame, unfiltered units; or the
+            samples (N, 6), each compensated with its own orientation, then averaged.
+        r_base_sensor: orientation of that frame in the base frame (3x3), or (N, 3, 3).
         temperature_c: sensor temperature now (None: thermal model not anchored).
         at: timestamp; default now, UTC.
     """
-    g = calibration.gravity_load(r_base_sensor)
+    w = np.atleast_2d(np.asarray(wrench_mean, dtype=np.float64))
+    r = np.asarray(r_base_sensor, dtype=np.float64)
+    rs = r[None] if r.ndim == 2 else r
+    if len(rs) != len(w):
+        raise ValueError(f"{len(w)} readings but {len(rs)} orientations")
+    g = np.array([calibration.gravity_load(ri) for ri in rs])
     gain = np.array(list(calibration.force_gain) + [1.0, 1.0, 1.0])
-    bias = np.asarray(wrench_mean, dtype=np.float64) - g / gain
+    bias = (w - g / gain).mean(axis=0)
     return calibration.model_copy(update={"bias": _six(bias), "temperature_c": temperature_c,
                                           "bias_updated_at": at or datetime.now(UTC)})
 

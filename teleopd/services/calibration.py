@@ -8,6 +8,12 @@ F/T calibration as an operator procedure (``teleopctl calibrate``).
   ``<state_dir>/thermal_arcs/``; repeat it during a warm-up, then
 * ``action=thermal-fit`` — fit bias(T) = a·T + b per axis from the recorded arcs and attach the
   model to the current calibration (R², standard error, excluded axes in the reply).
+* ``action=start mode=rebias [where=here]`` — re-bias in a known pose: the arm ramps to
+  ``calibration.rebias_pose`` (default the calibration pose) and back, or with ``where=here``
+  holds where it stands (contact-free: the operator's word); the sensor is averaged for ``calibration.rebias_s``, the
+  tool's gravity load at that pose (FK) is removed, the remainder becomes the bias and the
+  thermal anchor moves to the current temperature.  Refused when the reading moved more than
+  ``rebias_max_change_n`` from what the calibration predicts (contact?), or the arm moved.
 * ``action=abort`` — stop the arc; the arm decelerates within its limits.
 * ``action=status`` — phase and progress.
 """
@@ -24,8 +30,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import structlog
 
-from teleopd.pipeline.calibration_arc import ArcConfig, ArcRoutine, Phase  # noqa: F401
-from teleopd.pipeline.gravity_fit import FtCalibration, arc_residuals, fit_arc, fit_thermal_arcs
+from teleopd.pipeline.calibration_arc import ArcConfig, ArcRoutine, BiasHold, Phase
+from teleopd.pipeline.gravity_fit import (
+    FtCalibration,
+    arc_residuals,
+    fit_arc,
+    fit_thermal_arcs,
+    rebias,
+)
 
 if TYPE_CHECKING:
     from teleopd.daemon import Daemon
@@ -38,7 +50,7 @@ log = structlog.get_logger(__name__, component="calibration")
 class CalibrationJob:
     """One running arc and what to do with it when it ends."""
 
-    def __init__(self, mode: str, routine: ArcRoutine) -> None:
+    def __init__(self, mode: str, routine: ArcRoutine | BiasHold) -> None:
         self.mode = mode
         self.routine = routine
         self.temps: list[float] = []
@@ -64,10 +76,18 @@ def start(d: Daemon, params: dict[str, str]) -> dict[str, Any]:
     if job is not None and not job.closed:
         return {"ok": False, "error": "a calibration is already running"}
     mode = params.get("mode", "full")
-    if mode not in ("full", "thermal"):
-        return {"ok": False, "error": f"mode={mode!r}: use full or thermal"}
+    if mode not in ("full", "thermal", "rebias"):
+        return {"ok": False, "error": f"mode={mode!r}: use full, thermal or rebias"}
     cfg: ArcConfig = d.cfg.section("calibration")
-    routine = ArcRoutine(cfg, time.monotonic())
+    routine: ArcRoutine | BiasHold
+    if mode == "rebias":
+        if pipe.calibration is None:
+            return {"ok": False, "error": "no calibration to re-bias: run `teleopctl calibrate` first"}
+        here = params.get("where", "pose") == "here"
+        pose = None if here else (cfg.rebias_pose or cfg.pose)
+        routine = BiasHold(cfg, time.monotonic(), pose)
+    else:
+        routine = ArcRoutine(cfg, time.monotonic())
     lim = law.controller.limiter.limits
     why = routine.check_limits(tuple(lim.q_min), tuple(lim.q_max))
     if why is not None:
@@ -75,13 +95,18 @@ def start(d: Daemon, params: dict[str, str]) -> dict[str, Any]:
     ft_faults = d.ft.health().faults
     if ft_faults:
         return {"ok": False, "error": "F/T sensor faults: " + ", ".join(ft_faults)}
-    ok, msg = d.sm.start_calibration(require_deadman=cfg.require_deadman)
+    # a re-bias where the arm stands does not move it: no hold-to-run deadman needed
+    moves = not (isinstance(routine, BiasHold) and routine.pose is None)
+    ok, msg = d.sm.start_calibration(require_deadman=cfg.require_deadman and moves)
     if not ok:
         return {"ok": False, "error": msg}
     d.calibration_job = CalibrationJob(mode, routine)  # type: ignore[attr-defined]
     law.start_routine(routine)
-    log.info("calibration_started", mode=mode, pose=cfg.pose,
-             amplitude_deg=round(np.degrees(cfg.amplitude_rad), 1))
+    if mode == "rebias":
+        log.info("rebias_started", seconds=cfg.rebias_s, pose=getattr(routine, "pose", None))
+    else:
+        log.info("calibration_started", mode=mode, pose=cfg.pose,
+                 amplitude_deg=round(np.degrees(cfg.amplitude_rad), 1))
     return {"ok": True, "state": d.sm.state.value, "mode": mode}
 
 
@@ -197,6 +222,8 @@ def _fit_and_save(d: Daemon, mode: str, samples: np.ndarray, rotations: np.ndarr
         path = arcs / f"arc_{n:03d}.npz"
         np.savez(path, samples=samples, rotations=rotations, temperature_c=np.nan if temp is None else temp)
         return {"ok": True, "recorded": str(path), "temperature_c": temp, "arcs": n + 1}
+    if mode == "rebias":
+        return _rebias_and_save(d, samples, rotations, temp)
     tool = d.root.sim.model.tool_mass_kg if d.root.sim is not None else None
     cal = fit_arc(samples, tool=f"sim tool {tool} kg" if tool is not None else "configured tool",
                   temperature_c=temp, rotations=rotations)
@@ -218,6 +245,36 @@ def _fit_and_save(d: Daemon, mode: str, samples: np.ndarray, rotations: np.ndarr
             "temperature_c": temp, "samples": int(samples.shape[0]),
             "residual_rms_n": round(rms, 4),
             "gravity_sign": cal.gravity_sign}
+
+
+def _rebias_and_save(d: Daemon, samples: np.ndarray, rotations: np.ndarray,
+                     temp: float | None) -> dict[str, Any]:
+    from teleopd.pipeline.ft_stage import calibration_path
+
+    cfg: ArcConfig = d.cfg.section("calibration")
+    old: FtCalibration | None = d.ft_pipeline.calibration  # type: ignore[attr-defined]
+    if old is None:
+        raise ValueError("no calibration to re-bias")
+    if old.thermal is not None and temp is None:
+        raise ValueError("no valid sensor temperature: the thermal model needs one to re-anchor; "
+                         "nothing saved")
+    new = rebias(old, samples[:, 1:], rotations, temperature_c=temp)  # per-sample orientation
+    # what the current calibration predicts the bias is now (thermal trend included)
+    expected = np.asarray(old.bias, dtype=float)
+    if old.thermal is not None and old.temperature_c is not None and temp is not None:
+        slope = np.array([a.slope_per_c if a.included else 0.0 for a in old.thermal.axes])
+        expected = expected + slope * (temp - old.temperature_c)
+    change = float(np.linalg.norm(np.asarray(new.bias[:3]) - expected[:3]))
+    if change > cfg.rebias_max_change_n:
+        raise ValueError(f"the bias would move by {change:.1f} N (limit "
+                         f"{cfg.rebias_max_change_n:.1f} N): is the tool touching something? "
+                         "nothing saved")
+    path = calibration_path(d)
+    new.save(path)
+    return {"ok": True, "calibration": new, "file": str(path), "mode": "rebias",
+            "bias_change_n": round(change, 4), "temperature_c": temp,
+            "samples": int(samples.shape[0]),
+            "bias": [round(float(b), 4) for b in new.bias]}
 
 
 def thermal_fit(d: Daemon) -> tuple[dict[str, Any], FtCalibration | None]:

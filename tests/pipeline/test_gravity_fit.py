@@ -217,6 +217,23 @@ class TestRebias:
         assert 0.0 == pytest.approx(np.abs(arc_residuals(new, moved)).max(), abs=1e-8)
 
 
+    def test_rebias_over_samples_uses_each_orientation(self) -> None:
+        """Samples taken while the arm settles: each compensated with its own R, then averaged."""
+        samples, _ = synthetic_arc()
+        cal = fit_arc(samples, temperature_c=25.0, created_at=T0)
+        drift = np.array([0.8, -0.5, 2.0, 0.01, -0.02, 0.005])
+        moved, _ = synthetic_arc(bias=BIAS + drift)
+        rows = moved[690:710]
+        rots = np.array([cal.arc.orientation(float(x)) for x in rows[:, 0]])  # type: ignore[union-attr]
+        new = rebias(cal, rows[:, 1:], rots, temperature_c=30.0, at=T0)
+        np.testing.assert_allclose(new.bias, BIAS + drift, atol=1e-9)
+        with pytest.raises(ValueError, match="orientations"):
+            rebias(cal, rows[:, 1:], rots[:5], temperature_c=30.0)
+        # one orientation for all samples would be wrong while the wrist turns
+        wrong = rebias(cal, rows[:, 1:], np.repeat(rots[:1], len(rows), axis=0), temperature_c=30.0)
+        assert np.abs(np.asarray(wrong.bias) - (BIAS + drift)).max() > 1e-3
+
+
 class TestFitThermal:
     def test_exact_line(self) -> None:
         """Noise-free biases on a line: slope, intercept exact, R² = 1, SEE = 0."""
