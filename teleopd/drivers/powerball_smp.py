@@ -36,6 +36,9 @@ _ZERO6: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 _IMPLAUSIBLE_POS_RAD = 0.2   # beyond the soft limits by more than this: a corrupt sample
+_MAX_POS_RAD = 2 * math.pi      # GET_CONFIG plausibility in integer units (a revolution),
+_MAX_VEL_RAD_S = 20.0            # far above any Powerball joint (~1 rad/s),
+_MAX_ACC_RAD_S2 = 500.0          # and its acceleration: float bits read as mdeg are ~1e6 rad
 
 
 class PowerballSmpConfig(DriverConfig):
@@ -155,6 +158,15 @@ class PowerballSmp(ArmDriver):
             self._max_cur_ma[i] = values[ConfigParam.MAX_CUR]
             if not (mins[i] < maxs[i] and vels[i] > 0 and accs[i] > 0):
                 raise DriverError(f"{self.name}: joint{i + 1} reports implausible limits {values}")
+            if not (max(abs(mins[i]), abs(maxs[i])) <= _MAX_POS_RAD and vels[i] <= _MAX_VEL_RAD_S
+                    and accs[i] <= _MAX_ACC_RAD_S2):
+                # protocols.md §3.3: read as mdeg, a float-mode module's limits come out absurd;
+                # every number on the wire would then be misread, so never start
+                raise DriverError(
+                    f"{self.name}: joint{i + 1} limits {mins[i]:.4g}..{maxs[i]:.4g} rad, "
+                    f"{vels[i]:.4g} rad/s, {accs[i]:.4g} rad/s² are not plausible in the integer "
+                    "unit system (mdeg, mdeg/s) this driver speaks: is the module in float mode "
+                    "(config 0x06)? Set it to integer units with the SCHUNK tool")
             f, fc = self.cfg.target_vel_fraction, self.cfg.target_cur_fraction
             for cmd, value in ((Cmd.SET_TARGET_VEL, values[ConfigParam.MAX_VEL] * f),
                                (Cmd.SET_TARGET_ACC, values[ConfigParam.MAX_ACC] * f),

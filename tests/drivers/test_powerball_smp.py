@@ -105,6 +105,15 @@ class TestStartup:
                     await drv.configure()
         run(body)
 
+    def test_float_unit_module_is_refused(self) -> None:
+        """A module in float mode (config 0x06) would have every number misread: never start."""
+        async def body() -> None:
+            async with rig({"float_units": True}, start=False) as (drv, _, _m):
+                await drv.open()
+                with pytest.raises(DriverError, match=r"float mode \(config 0x06\)"):
+                    await drv.configure()
+        run(body)
+
     def test_recoverable_startup_error_is_acknowledged(self) -> None:
         """A joint left in a recoverable error (TOO_FAST) is ACKed during start-up."""
         async def body() -> None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import struct
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -64,6 +65,7 @@ class PowerballSimConfig(pydantic.BaseModel):
     nominal_period_s: float = pydantic.Field(0.004, gt=0)
     ack_move_vel: bool = False             # real firmware: unknown (protocols.md §12)
     referenced: bool = True
+    float_units: bool = False              # a module left in float mode: GET_CONFIG in float32 bits
     error_repeat_s: float = 15.0           # unacknowledged errors repeat (manual: 15 s)
 
 
@@ -176,7 +178,11 @@ class SmpNodes:
         if param == smp.ConfigParam.MAX_CUR:
             return c.max_cur_ma
         value = table.get(param)  # type: ignore[call-overload]
-        return None if value is None else round(value * smp.MDEG_PER_RAD)
+        if value is None:
+            return None
+        if c.float_units:   # the same number in degrees, as the float32 bit pattern (int32 LE)
+            return int(struct.unpack("<i", struct.pack("<f", math.degrees(value)))[0])
+        return round(value * smp.MDEG_PER_RAD)
 
     def _move_vel(self, node: _Node, v: float, t: float) -> list[bytes]:
         c, j = self.cfg, node.joint
