@@ -66,6 +66,11 @@ class SafetyConfig(_Strict):
     joint_state_max_age_s: float = pydantic.Field(0.02, gt=0)  # ~5 cycles at 250 Hz
     wrench_max_age_s: float = pydantic.Field(0.02, gt=0)
     auto_enable: bool = False      # enable at start-up (simulated rig); the operator still engages
+    # F/T sensor lost while teleoperating (silent, saturated, status error, or no compensated
+    # wrench for ft_loss_s): "disengage" stops the arm and needs a fresh deadman press to go on
+    # (without force feedback, status shows why); "continue" only switches the feedback off
+    on_ft_loss: Literal["disengage", "continue"] = "disengage"
+    ft_loss_s: float = pydantic.Field(0.1, gt=0)
 
 
 class FeedbackConfig(_Strict):

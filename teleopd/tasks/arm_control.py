@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import structlog
 
-from teleopd.pipeline.teleop_state import Inputs
+from teleopd.pipeline.teleop_state import Inputs, State
 from teleopd.services import calibration
 
 if TYPE_CHECKING:
@@ -30,6 +30,7 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
         d.law = law  # type: ignore[attr-defined]
         safety = d.root.safety
         ticker = d.ticker("arm_control", d.root.rates.arm_hz)
+        ft_watch = FtLossWatch(d)
         try:
             async for tick in ticker:
                 t0 = time.perf_counter_ns()
@@ -57,6 +58,13 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
                         log.error("engage_failed", reason="master sample unusable for the mapping")
                         d.sm.disengage("engage failed: master sample unusable")
                         decision = d.sm.update_moving_allowed()
+                ft_lost = ft_watch.update()
+                if ft_lost is not None and d.sm.state is State.TELEOP:
+                    log.error("ft_lost", reason=ft_lost, policy=safety.on_ft_loss)
+                    if safety.on_ft_loss == "disengage":
+                        d.sm.disengage(f"F/T sensor lost ({ft_lost}): force feedback off; "
+                                       "press the deadman to continue without it")
+                        decision = d.sm.update_moving_allowed()
                 cmd = law.step(tick.deadline_ns, m, js, decision.moving_allowed)
                 if law.disengage_request is not None:
                     log.warning("disengaged", reason=law.disengage_request)
@@ -73,3 +81,27 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
             ticker.close()
 
     return run
+
+
+class FtLossWatch:
+    """
+    Reports the moment the F/T chain is lost: error-level sensor faults (silent, saturated,
+    status bits) or no compensated wrench for ``safety.ft_loss_s`` after there was one.  Only
+    the healthy -> lost edge is reported, so a re-engage without the sensor stays possible.
+    """
+
+    def __init__(self, d: Daemon) -> None:
+        self.d = d
+        self._ok = False
+
+    def update(self) -> str | None:
+        d = self.d
+        if d.ft is None:
+            return None
+        faults = [f for f in d.ft.health().faults if f.startswith("ft:")]
+        fresh = d.ch.wrench.latest(d.root.safety.ft_loss_s) is not None
+        ok = fresh and not faults
+        was_ok, self._ok = self._ok, ok
+        if was_ok and not ok:
+            return ", ".join(faults) if faults else f"no compensated wrench for {d.root.safety.ft_loss_s:g} s"
+        return None
