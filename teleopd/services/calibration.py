@@ -25,6 +25,7 @@ import json
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -58,6 +59,16 @@ class CalibrationJob:
         self.finishing = False     # fit and save running in a worker thread
         self.fit_started = False
         self.closed = False        # the state machine has left CALIBRATING for this job
+
+
+_TASKS: set[asyncio.Task[None]] = set()
+
+
+def _background(coro: Coroutine[Any, Any, None], name: str) -> None:
+    """A task outside the TaskGroup (fit, report): referenced until done, cancelled at exit."""
+    task = asyncio.get_running_loop().create_task(coro, name=name)
+    _TASKS.add(task)
+    task.add_done_callback(_TASKS.discard)
 
 
 def _state_dir(d: Daemon) -> Path:
@@ -158,7 +169,7 @@ def on_tick(d: Daemon, law: ArmLaw, js: JointState | None) -> None:
     elif r.phase is Phase.DONE and not job.fit_started:
         job.fit_started = job.finishing = True
         law.routine = None
-        asyncio.get_running_loop().create_task(_finish(d, job), name="calibration-fit")
+        _background(_finish(d, job), "calibration-fit")
     elif job.fit_started and not job.finishing:
         job.closed = True
         ok = bool(job.result.get("ok"))
@@ -182,8 +193,7 @@ async def _finish(d: Daemon, job: CalibrationJob) -> None:
         job.result = res
         log.info("calibration_done", **{k: v for k, v in res.items() if k != "thermal"})
         if "report" in res:   # plots in the background: the rig does not wait for them
-            asyncio.get_running_loop().create_task(_report(res["file"], res["report"]),
-                                                   name="calibration-report")
+            _background(_report(res["file"], res["report"]), "calibration-report")
     except Exception as exc:  # noqa: BLE001 - reported to the operator, calibration unchanged
         job.result = {"ok": False, "error": f"fit failed: {exc!r}"}
         log.error("calibration_failed", error=repr(exc))
@@ -195,6 +205,7 @@ async def _report(cal_file: str, rep: str) -> None:
     """PNG plots in a child process: plotting must not hold this process's GIL."""
     import sys
 
+    proc = None
     try:
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "teleopd.services.calibration_report", cal_file,
@@ -208,6 +219,10 @@ async def _report(cal_file: str, rep: str) -> None:
             log.info("calibration_report_written", report=rep)
     except (OSError, TimeoutError) as exc:
         log.warning("calibration_report_failed", error=repr(exc))
+    finally:
+        if proc is not None and proc.returncode is None:   # shutdown or timeout: no orphan
+            proc.kill()
+            await asyncio.shield(proc.wait())
 
 
 def _fit_and_save(d: Daemon, mode: str, samples: np.ndarray, rotations: np.ndarray,
