@@ -9,11 +9,17 @@ from __future__ import annotations
 
 import logging
 import sys
-from typing import Literal
+from typing import Any, Literal
 
+import msgspec
 import structlog
 
 Format = Literal["auto", "json", "console"]
+
+
+def _strict_json(obj: Any, **_: Any) -> str:
+    """Strict JSON (NaN and ±inf become null: journald/jq consumers reject bare NaN)."""
+    return msgspec.json.encode(obj, enc_hook=repr).decode()
 
 
 def setup(level: str = "info", fmt: Format = "auto", cache: bool = True) -> None:
@@ -28,7 +34,7 @@ def setup(level: str = "info", fmt: Format = "auto", cache: bool = True) -> None
     renderer: structlog.types.Processor
     if use_json:
         shared += [structlog.processors.format_exc_info]
-        renderer = structlog.processors.JSONRenderer()
+        renderer = structlog.processors.JSONRenderer(serializer=_strict_json)
     else:
         renderer = structlog.dev.ConsoleRenderer(colors=sys.stderr.isatty())
     structlog.configure(

@@ -28,8 +28,10 @@ def summary(d: Daemon) -> dict[str, Any]:
     if law is not None:
         diag = law.diagnostics()
         d.control_info = diag
-        out["track_err_mrad"] = round(1000 * diag.get("tracking_error_rad", math.nan), 1)
-        out["tip_err_mm"] = round(1000 * diag.get("tip_error_m", math.nan), 1)
+        for key, src in (("track_err_mrad", "tracking_error_rad"), ("tip_err_mm", "tip_error_m")):
+            v = diag.get(src)
+            # not tracking (holding, disengaged): no figure rather than NaN
+            out[key] = round(1000 * v, 1) if v is not None and math.isfinite(v) else None
     w = d.ch.wrench.peek()
     if w is not None:
         f = w.force
