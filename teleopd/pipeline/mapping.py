@@ -16,7 +16,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from teleopd.pipeline.kinematics import TransformConfig
 
@@ -124,6 +124,10 @@ class CartesianMapConfig(BaseModel):
         return self
 
 
+class _TooFar(Exception):
+    """Absolute-mode engage refused: the first target is far from the slave."""
+
+
 class MappingConfig(BaseModel):
     """
     The ``[mapping]`` table: which map, and whether the clutch captures offsets.
@@ -133,6 +137,11 @@ class MappingConfig(BaseModel):
     mode: Literal["joint", "cartesian"] = "cartesian"
     relative: bool = True
     """True: clutch mode (engage captures the offset, engaging never moves the slave)."""
+    absolute_engage_max_m: float = Field(0.05, gt=0.0)
+    """Absolute mode: engaging is refused when the master's target is farther than this from the
+    slave tool (m), so a forgotten master pose never becomes a long unattended move."""
+    absolute_engage_max_rad: float = Field(0.2, gt=0.0)
+    """Absolute mode: the same for orientation (Cartesian) or any joint (joint map), rad."""
     joint: JointMapConfig = JointMapConfig()
     cartesian: CartesianMapConfig = CartesianMapConfig()
 
@@ -239,6 +248,7 @@ class Telemapper:
         self._lo = tuple(q_min) if q_min is not None else None
         self._hi = tuple(q_max) if q_max is not None else None
         self.rejected = 0
+        self.reject_reason = ""   # why the last engage was refused
         self.engages = 0
         self.reset()
 
@@ -283,6 +293,12 @@ class Telemapper:
                 if len(sq) != 6 or not all(math.isfinite(v) for v in (*sq, *mq)):
                     raise ValueError("non-finite or wrong-size joints")
                 self._q_off = tuple(s - m for s, m in zip(sq, mq, strict=True)) if cfg.relative else (0.0,) * 6
+                if not cfg.relative:
+                    far = max(abs(s - m) for s, m in zip(sq, mq, strict=True))
+                    if far > cfg.absolute_engage_max_rad:
+                        raise _TooFar(f"absolute mode: the master maps {far:.3f} rad from the "
+                                      f"slave (limit {cfg.absolute_engage_max_rad:g} rad); bring "
+                                      "the master to the slave's pose first")
             else:
                 if master.position is None or master.quaternion is None:
                     raise ValueError("cartesian mode needs the master pose")
@@ -293,8 +309,23 @@ class Telemapper:
                 self._m0_r = quat_to_matrix(master.quaternion)
                 self._m0_p = p
                 self._s0 = s0.copy()
-        except (TypeError, ValueError):
+                if not cfg.relative:
+                    t = self._cart(p, master.quaternion)
+                    dist = float(np.linalg.norm(t[:3, 3] - s0[:3, 3]))
+                    cos = (float(np.trace(t[:3, :3].T @ s0[:3, :3])) - 1.0) / 2.0
+                    ang = math.acos(max(-1.0, min(1.0, cos)))
+                    if dist > cfg.absolute_engage_max_m or ang > cfg.absolute_engage_max_rad:
+                        raise _TooFar(f"absolute mode: the master maps {dist:.3f} m / {ang:.3f} rad "
+                                      f"from the slave tool (limits {cfg.absolute_engage_max_m:g} m "
+                                      f"/ {cfg.absolute_engage_max_rad:g} rad); bring the master to "
+                                      "the slave's pose first")
+        except _TooFar as exc:
             self.rejected += 1
+            self.reject_reason = str(exc)
+            return False
+        except (TypeError, ValueError) as exc:
+            self.rejected += 1
+            self.reject_reason = f"master sample unusable for the mapping: {exc}"
             return False
         self._engaged = True
         self.engages += 1

@@ -55,8 +55,9 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
                 ))
                 if decision.engage and m is not None and js is not None:
                     if not law.engage(m.value, js.value):
-                        log.error("engage_failed", reason="master sample unusable for the mapping")
-                        d.sm.disengage("engage failed: master sample unusable")
+                        why = law.mapper.reject_reason
+                        log.error("engage_failed", reason=why)
+                        d.sm.disengage(f"engage refused: {why}")
                         decision = d.sm.update_moving_allowed()
                 ft_lost = ft_watch.update()
                 if ft_lost is not None and d.sm.state is State.TELEOP:

@@ -43,10 +43,38 @@ def matrix_to_quat(r: np.ndarray) -> tuple[float, float, float, float]:
     return tuple(q)  # type: ignore[return-value]
 
 
+# absolute mode with the engage-distance guard opened: these tests check the map itself
+MAP_ONLY: dict = {"relative": False, "absolute_engage_max_m": 1e3, "absolute_engage_max_rad": 1e3}
+
+
+class TestAbsoluteEngageGuard:
+    def test_joint_mode_far_master_is_refused(self) -> None:
+        m = Telemapper(MappingConfig(mode="joint", relative=False))
+        master = MasterSample(q=(0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        assert not m.engage(master, (0.0,) * 6)
+        assert not m.engaged and m(master) is None
+        assert "0.500 rad" in m.reject_reason and "bring the master" in m.reject_reason
+        assert m.engage(master, (0.45, 0.0, 0.0, 0.0, 0.0, 0.0))   # within 0.2 rad
+
+    def test_cartesian_far_master_is_refused(self) -> None:
+        m = Telemapper(MappingConfig(mode="cartesian", relative=False))
+        master = MasterSample(position=(0.0, 0.0, 0.510), quaternion=(1.0, 0.0, 0.0, 0.0))
+        slave = np.eye(4)
+        slave[:3, 3] = (0.3, 0.0, 0.205)        # the master maps to (0, 0, 0.205): 0.3 m away
+        assert not m.engage(master, slave)
+        assert "0.300 m" in m.reject_reason
+        slave[:3, 3] = (0.02, 0.0, 0.205)
+        assert m.engage(master, slave)
+        turned = slave.copy()
+        turned[:3, :3] = quat_to_matrix((math.cos(0.2), 0.0, 0.0, math.sin(0.2)))  # 0.4 rad
+        m2 = Telemapper(MappingConfig(mode="cartesian", relative=False))
+        assert not m2.engage(master, turned) and "0.400 rad" in m2.reject_reason
+
+
 class TestJointMap:
     def test_locked_joint_is_ignored(self) -> None:
         """iiwa joint 3 does not reach the slave; the others map 1:1 except the inverted A6."""
-        m = Telemapper(MappingConfig(mode="joint", relative=False))
+        m = Telemapper(MappingConfig(mode="joint", **MAP_ONLY))
         master = MasterSample(q=(0.1, 0.2, 9.9, 0.4, 0.5, 0.6, 0.7))
         assert m.engage(master, (0.0,) * 6)
         target = m(master)
@@ -56,7 +84,7 @@ class TestJointMap:
         """slave = offset + scale * sign * master[source]."""
         cfg = JointMapConfig(master_joint=(7, 6, 5, 4, 2, 1), sign=(-1, 1, 1, 1, 1, 1),
                              offset=(0.1, 0, 0, 0, 0, 0), scale=(2, 1, 1, 1, 1, 0.5))
-        m = Telemapper(MappingConfig(mode="joint", relative=False, joint=cfg))
+        m = Telemapper(MappingConfig(mode="joint", **MAP_ONLY, joint=cfg))
         master = MasterSample(q=(1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.2))
         m.engage(master, (0.0,) * 6)
         target = m(master)
@@ -69,7 +97,7 @@ class TestJointMap:
 
     def test_clipped_to_slave_limits(self) -> None:
         """With slave limits given, joint targets are clipped and flagged."""
-        m = Telemapper(MappingConfig(mode="joint", relative=False), KIN.q_min, KIN.q_max)
+        m = Telemapper(MappingConfig(mode="joint", **MAP_ONLY), KIN.q_min, KIN.q_max)
         master = MasterSample(q=(3.1, 0, 0, 0, 0, 0, 0))
         m.engage(master, (0.0,) * 6)
         target = m(master)
@@ -93,7 +121,7 @@ class TestJointMap:
 class TestCartesianMap:
     def test_origins_correspond(self) -> None:
         """The master shoulder point maps onto the slave shoulder point (base offsets)."""
-        m = Telemapper(MappingConfig(mode="cartesian", relative=False))
+        m = Telemapper(MappingConfig(mode="cartesian", **MAP_ONLY))
         master = MasterSample(position=(0.0, 0.0, 0.510), quaternion=(1.0, 0.0, 0.0, 0.0))
         m.engage(master, np.eye(4))
         target = m(master)
@@ -102,7 +130,7 @@ class TestCartesianMap:
 
     def test_reach_scaling_per_axis(self) -> None:
         """A full master reach maps to a full slave reach on each axis (Table 2.2)."""
-        m = Telemapper(MappingConfig(mode="cartesian", relative=False))
+        m = Telemapper(MappingConfig(mode="cartesian", **MAP_ONLY))
         m.engage(MasterSample(position=(0, 0, 0.51), quaternion=(1, 0, 0, 0)), np.eye(4))
         target = m(MasterSample(position=(0.955, -0.955, 0.51 + 1.305), quaternion=(1, 0, 0, 0)))
         assert target is not None and target.pose is not None
@@ -110,7 +138,7 @@ class TestCartesianMap:
 
     def test_orientation_unscaled(self) -> None:
         """Orientation passes through unchanged (identity alignment)."""
-        m = Telemapper(MappingConfig(mode="cartesian", relative=False))
+        m = Telemapper(MappingConfig(mode="cartesian", **MAP_ONLY))
         q = (0.9, 0.1, -0.3, 0.2)
         m.engage(MasterSample(position=(0, 0, 0.5), quaternion=q), np.eye(4))
         target = m(MasterSample(position=(0.1, 0.2, 0.5), quaternion=q))
