@@ -181,6 +181,9 @@ class Daemon:
 
     # -- status --------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
+        from teleopd.tasks.status import summary
+
+        summary(self)   # control figures of this instant, consistent with the state below
         devices: dict[str, dict[str, Any]] = {}
         for key, drv in self.drivers.items():
             sec = getattr(self.root, key)

@@ -124,6 +124,35 @@ class TestDaemonEndToEnd:
         assert errors, "never saw a tracking sample"
         assert min(errors) < 0.01
 
+    def _teleopctl_calibrate(self, daemon: Daemon, *flags: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "teleopd.ctl.cli", "--connect",
+                               daemon.endpoint, "--prefix", PREFIX, "calibrate", *flags],
+                              capture_output=True, text=True, timeout=90)
+
+    def test_rebias_here_refused_in_contact(self, daemon: Daemon) -> None:
+        """A re-bias while the tool presses on the surface would hide the contact: refused.
+
+        Runs right after the first contact, while the clutch offset is still the start-up one
+        (every later disable/re-engage shifts how deep the scripted press goes)."""
+        seen: list[float] = []
+
+        def holding_deep(s: dict[str, Any]) -> bool:
+            # two readings > 30 N, not falling: the scripted press is in its hold phase (1.5 s),
+            # not lifting, so the arm stops still pressing when disabled
+            seen.append(float(s["control"].get("contact_force_n", 0.0)))
+            return len(seen) > 1 and seen[-2] > 30.0 and seen[-1] > 30.0 and seen[-1] >= seen[-2] - 0.5
+
+        daemon.wait_status(holding_deep, 30.0, "holding a press on the surface")
+        assert daemon.call("disable")["state"] == "idle"   # the arm stops where it is: pressing
+        assert daemon.call("enable")["state"] == "enabled"
+        before = (daemon.state / "ft_calibration.json").read_bytes()
+        out = self._teleopctl_calibrate(daemon, "--rebias-here")
+        assert out.returncode == 1, out.stdout + out.stderr
+        assert "touching something" in out.stdout, out.stdout
+        assert (daemon.state / "ft_calibration.json").read_bytes() == before
+        daemon.wait_status(lambda s: s["daemon"]["state"] in ("enabled", "teleop"), 5.0,
+                           "back to enabled after the refused re-bias")
+
     def test_teleopctl_status_live(self, daemon: Daemon) -> None:
         """teleopctl from another process prints live task and device figures."""
         out = subprocess.run([sys.executable, "-m", "teleopd.ctl.cli", "--connect",
@@ -161,11 +190,6 @@ class TestDaemonEndToEnd:
         st = daemon.call("status")
         assert st["daemon"]["state"] in ("enabled", "teleop")
 
-    def _teleopctl_calibrate(self, daemon: Daemon, *flags: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "teleopd.ctl.cli", "--connect",
-                               daemon.endpoint, "--prefix", PREFIX, "calibrate", *flags],
-                              capture_output=True, text=True, timeout=90)
-
     def test_rebias_in_known_pose(self, daemon: Daemon) -> None:
         """--rebias: to the calibration pose, average, back; a new file, the previous one kept."""
         assert daemon.call("disable")["state"] == "idle"
@@ -180,20 +204,6 @@ class TestDaemonEndToEnd:
         assert (daemon.state / "ft_calibration.json").read_bytes() != before
         daemon.wait_status(lambda s: s["daemon"]["state"] in ("enabled", "teleop"), 5.0,
                            "enabled after the re-bias")
-
-    def test_rebias_here_refused_in_contact(self, daemon: Daemon) -> None:
-        """A re-bias while the tool presses on the surface would hide the contact: refused."""
-        daemon.wait_status(lambda s: s["control"].get("contact_force_n", 0.0) > 20.0, 30.0,
-                           "pressing on the surface")
-        assert daemon.call("disable")["state"] == "idle"   # the arm stops where it is: pressing
-        assert daemon.call("enable")["state"] == "enabled"
-        before = (daemon.state / "ft_calibration.json").read_bytes()
-        out = self._teleopctl_calibrate(daemon, "--rebias-here")
-        assert out.returncode == 1, out.stdout + out.stderr
-        assert "touching something" in out.stdout, out.stdout
-        assert (daemon.state / "ft_calibration.json").read_bytes() == before
-        daemon.wait_status(lambda s: s["daemon"]["state"] in ("enabled", "teleop"), 5.0,
-                           "back to enabled after the refused re-bias")
 
     def test_calibrate_refused_while_teleoperating(self, daemon: Daemon) -> None:
         """The arc never starts in the middle of teleoperation."""
