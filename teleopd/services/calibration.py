@@ -10,10 +10,11 @@ F/T calibration as an operator procedure (``teleopctl calibrate``).
   model to the current calibration (R², standard error, excluded axes in the reply).
 * ``action=start mode=rebias [where=here]`` — re-bias in a known pose: the arm ramps to
   ``calibration.rebias_pose`` (default the calibration pose) and back, or with ``where=here``
-  holds where it stands (contact-free: the operator's word); the sensor is averaged for ``calibration.rebias_s``, the
-  tool's gravity load at that pose (FK) is removed, the remainder becomes the bias and the
-  thermal anchor moves to the current temperature.  Refused when the reading moved more than
-  ``rebias_max_change_n`` from what the calibration predicts (contact?), or the arm moved.
+  holds where it stands (contact-free: the operator's word).  The sensor is averaged for
+  ``calibration.rebias_s``, the tool's gravity load at each sample's pose (FK) is removed, the
+  remainder becomes the bias and the thermal anchor moves to the current temperature.
+  Refused when the bias would move more than ``rebias_max_change_n`` from what the
+  calibration predicts (contact?), the arm moved, or the reading is unsteady.
 * ``action=abort`` — stop the arc; the arm decelerates within its limits.
 * ``action=status`` — phase and progress.
 """
@@ -24,8 +25,8 @@ import asyncio
 import json
 import time
 from datetime import UTC, datetime
-from pathlib import Path
 from collections.abc import Coroutine
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -194,6 +195,9 @@ async def _finish(d: Daemon, job: CalibrationJob) -> None:
         log.info("calibration_done", **{k: v for k, v in res.items() if k != "thermal"})
         if "report" in res:   # plots in the background: the rig does not wait for them
             _background(_report(res["file"], res["report"]), "calibration-report")
+    except ValueError as exc:   # a refused fit or re-bias: the message is for the operator
+        job.result = {"ok": False, "error": str(exc)}
+        log.error("calibration_failed", error=str(exc))
     except Exception as exc:  # noqa: BLE001 - reported to the operator, calibration unchanged
         job.result = {"ok": False, "error": f"fit failed: {exc!r}"}
         log.error("calibration_failed", error=repr(exc))
