@@ -31,6 +31,7 @@ from teleopd.pipeline.limiter import JointLimits, Limiter
 from teleopd.pipeline.pd import PD
 
 _ZERO6: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+_STREAM_GAP_S = 0.1   # target samples further apart than this give no velocity estimate
 
 
 class ControlConfig(pydantic.BaseModel):
@@ -136,6 +137,7 @@ class JointController:
         self._tq: tuple[float, ...] | None = None   # last target sample
         self._tq_t = 0.0                             # its acquisition time (s)
         self._tv = [0.0] * 6                         # its velocity estimate (rad/s)
+        self._tq_dt = _STREAM_GAP_S                  # its last sample interval (s)
         self.counters = {"holds": 0, "target_jumps": 0, "steps": 0}
 
     # -- state machine hooks ---------------------------------------------------------------------
@@ -146,6 +148,7 @@ class JointController:
         self.pd.reset()
         self._tq = None
         self._tv = [0.0] * 6
+        self._tq_dt = _STREAM_GAP_S
 
     def hold(self, reason: str) -> None:
         """Latch holding (also used by the state machine, e.g. on deadman release)."""
@@ -212,12 +215,19 @@ class JointController:
                          lim.fallback)
 
     def _track_target(self, tq: tuple[float, ...], t_s: float) -> None:
-        """Velocity of the target stream from its last two distinct samples (ZOH-aware)."""
+        """Velocity of the target stream from its last two distinct samples (ZOH-aware).
+
+        A repeat of the last value is a zero-order hold between samples; once the value has not
+        changed for two of the stream's sample intervals the stream has stopped, and its
+        velocity is zero (else the feed-forward would hold the slave off a target at rest)."""
         prev = self._tq
         if prev is not None and tq == prev:
+            if t_s - self._tq_t > 2.0 * self._tq_dt:
+                self._tv = [0.0] * 6
             return
-        if prev is not None and 1e-4 < t_s - self._tq_t < 0.1:
+        if prev is not None and 1e-4 < t_s - self._tq_t < _STREAM_GAP_S:
             dt = t_s - self._tq_t
+            self._tq_dt = dt
             vmax = self.cfg.max_velocity
             for j in range(6):
                 step = tq[j] - prev[j]
@@ -228,6 +238,7 @@ class JointController:
                     self._tv[j] = min(max(step / dt, -vmax[j]), vmax[j])
         else:
             self._tv = [0.0] * 6
+            self._tq_dt = _STREAM_GAP_S
         self._tq, self._tq_t = tq, t_s
 
     def _out(self, t_ns: int, v: tuple[float, ...], err: tuple[float, ...],

@@ -227,6 +227,41 @@ class TestTargetValidation:
         assert max(v) <= 4.0 / 250 + 1e-12
 
 
+def _track(period_ticks: int, ramp_s: float = 1.0, rest_s: float = 1.5) -> tuple[float, float]:
+    """Joint 5 target ramps at 0.5 rad/s, then rests; samples every ``period_ticks`` ticks, held
+    in between with their age (ZOH).  Returns (mid-ramp error, final error), rad."""
+    cfg = ControlConfig()
+    dt = 1.0 / cfg.rate_hz
+    arm = SteppedArm(dt, initial_q=HOME)
+    ctl = JointController(cfg, Q_MIN, Q_MAX)
+    ctl.resume()
+    n_ramp, n = int(ramp_s / dt), int((ramp_s + rest_s) / dt)
+    sample, sample_k, mid = HOME, 0, math.nan
+    for k in range(n):
+        if k % period_ticks == 0:
+            s = min(k, n_ramp) * dt * 0.5
+            sample, sample_k = (*HOME[:4], HOME[4] + s, HOME[5]), k
+        q, qd = arm.state()
+        js = JointState(t_ns=int(k * dt * 1e9), seq=k, position=q, velocity=qd)  # type: ignore[arg-type]
+        out = ctl.step(int(k * dt * 1e9), sample, (k - sample_k) * dt, js)
+        ctl.sent(JointCommand(t_ns=out.command.t_ns, seq=k, velocity=arm.command(out.command.velocity)))  # type: ignore[arg-type]
+        arm.advance()
+        if k == n_ramp // 2:
+            mid = abs(sample[4] - q[4])
+    return mid, abs(sample[4] - arm.state()[0][4])
+
+
+class TestFeedForward:
+    @pytest.mark.parametrize("period_ticks", [1, 3])   # a routine every tick; a ~83 Hz master
+    def test_tracks_a_ramp_and_settles_when_the_stream_stops(self, period_ticks: int) -> None:
+        """While the stream moves, the feed-forward keeps the error small; once its value stops
+        changing, the feed-forward stops too and the joint settles on the target (a kept stale
+        velocity would hold it v/Kp = 0.05 rad past it)."""
+        mid, final = _track(period_ticks)
+        assert mid < 0.01
+        assert final < 1e-3
+
+
 class TestThesisLaw:
     def test_saturates_and_slews(self) -> None:
         """clip(5e, vmax) then |Δu| <= slew: a big error ramps at 0.04 per cycle up to vmax."""
