@@ -57,24 +57,24 @@ class Phase(enum.StrEnum):
     ABORTED = "aborted"
 
 
-class ArcRoutine:
-    """The arc: approach, settle, sweep joint ``cfg.joint`` from +amplitude to -amplitude, return."""
+class _Routine:
+    """
+    The shared sequence: approach ``start`` from where the arm stands (skipped when ``start`` is
+    None: the arm stays where it is), settle, the routine's own sampling phase (``SWEEP``), then
+    return to where the arm stood.  Timeout and abort apply in every phase; fresh, finite
+    samples are kept only while sampling.
+    """
 
-    def __init__(self, cfg: ArcConfig, t0_s: float) -> None:
+    def __init__(self, cfg: ArcConfig, t0_s: float, start: tuple[float, ...] | None) -> None:
         self.cfg = cfg
-        self.phase = Phase.APPROACH
+        self.phase = Phase.APPROACH if start is not None else Phase.SETTLE
         self.reason = ""
-        self._t0 = t0_s
-        self._t_phase = t0_s
-        q = list(cfg.pose)
-        q[cfg.joint] = cfg.amplitude_rad
-        self._start = tuple(q)
-        self._bins: dict[int, int] = {}
+        self._t0 = self._t_phase = t0_s
+        self._start = start
+        self._home: tuple[float, ...] | None = None
+        self._end: tuple[float, ...] | None = None    # the last sampling target
         self._rows: list[tuple[float, ...]] = []
         self._rots: list[NDArray[np.float64]] = []
-        self._sweep_from = cfg.amplitude_rad
-        self._home: tuple[float, ...] | None = None
-        self._end: tuple[float, ...] | None = None
         self.stale_skipped = 0
 
     @property
@@ -86,16 +86,6 @@ class ArcRoutine:
     def active(self) -> bool:
         return self.phase in (Phase.APPROACH, Phase.SETTLE, Phase.SWEEP, Phase.RETURN)
 
-    @property
-    def progress(self) -> float:
-        """0..1 over the sweep (the approach counts as 0)."""
-        if self.phase in (Phase.DONE, Phase.RETURN):
-            return 1.0
-        if self.phase is not Phase.SWEEP or not self._rows:
-            return 0.0
-        span = 2 * self.cfg.amplitude_rad
-        return min(1.0, (self._sweep_from - self._rows[-1][0]) / span)
-
     def abort(self, reason: str) -> None:
         if self.active:
             self.phase, self.reason = Phase.ABORTED, reason
@@ -105,35 +95,94 @@ class ArcRoutine:
         c = self.cfg
         if self._home is None:
             self._home = tuple(q)
+        start = self._start if self._start is not None else self._home
         if self.active and t_s - self._t0 > c.timeout_s:
             self.abort(f"timed out after {c.timeout_s:.0f} s")
         if self.phase is Phase.APPROACH:
-            if max(abs(a - b) for a, b in zip(q, self._start, strict=True)) < c.tolerance_rad:
+            if _dist(q, start) < c.tolerance_rad:
                 self.phase, self._t_phase = Phase.SETTLE, t_s
-                return self._start
-            return self._ramp(self._home, self._start, t_s - self._t0)
+                return start
+            return _ramp(self._home, start, t_s - self._t0, c.approach_speed_rad_s)
         if self.phase is Phase.SETTLE:
             if t_s - self._t_phase >= c.settle_s:
                 self.phase, self._t_phase = Phase.SWEEP, t_s
-            return self._start
+            return start
         if self.phase is Phase.SWEEP:
-            s = c.amplitude_rad - c.speed_rad_s * (t_s - self._t_phase)
-            tgt = list(self._start)
-            tgt[c.joint] = max(-c.amplitude_rad, s)
-            if s <= -c.amplitude_rad and abs(q[c.joint] + c.amplitude_rad) < c.tolerance_rad:
-                self.phase, self._t_phase = Phase.RETURN, t_s
-                self._end = tuple(tgt)
-            return tuple(tgt)
+            tgt, done = self._sample_target(t_s - self._t_phase, start, q)
+            if done:
+                self.phase, self._t_phase, self._end = Phase.RETURN, t_s, tgt
+            return tgt
         if self.phase is Phase.RETURN:
-            assert self._home is not None
-            if max(abs(a - b) for a, b in zip(q, self._home, strict=True)) < c.tolerance_rad:
+            if _dist(q, self._home) < c.tolerance_rad:
                 self.phase = Phase.DONE
                 return None
-            return self._ramp(self._end, self._home, t_s - self._t_phase)
+            return _ramp(self._end, self._home, t_s - self._t_phase, c.approach_speed_rad_s)
         return None
 
-    def _ramp(self, a: tuple[float, ...] | None, b: tuple[float, ...], dt_s: float) -> tuple[float, ...]:
-        return _ramp(a, b, dt_s, self.cfg.approach_speed_rad_s)
+    def record(self, q: tuple[float, ...], wrench: tuple[float, ...],
+               rotation: NDArray[np.float64], fresh: bool = True) -> None:
+        """Keep a sample while sampling.
+
+        ``fresh`` False (the wrench is older than the sensor's stale limit) skips and counts it:
+        a frozen reading must never enter the fit."""
+        if self.phase is not Phase.SWEEP:
+            return
+        if not fresh or not all(math.isfinite(x) for x in wrench):
+            self.stale_skipped += 1
+            return
+        if self._keep(q):
+            self._rows.append((q[self.cfg.joint], *wrench))
+            self._rots.append(np.asarray(rotation, dtype=float)[:3, :3].copy())
+
+    def samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """((N, 7) joint ``cfg.joint`` angle + Fx..Tz, (N, 3, 3) R_base_sensor)."""
+        return np.array(self._rows, dtype=float), np.array(self._rots, dtype=float)
+
+    def _sample_target(self, dt_s: float, start: tuple[float, ...],
+                       q: tuple[float, ...]) -> tuple[tuple[float, ...], bool]:
+        """(target, sampling finished) ``dt_s`` into the sampling phase."""
+        raise NotImplementedError
+
+    def _keep(self, q: tuple[float, ...]) -> bool:
+        """Whether a fresh sample taken at joints ``q`` is kept."""
+        return True
+
+
+class ArcRoutine(_Routine):
+    """The arc: approach, settle, sweep joint ``cfg.joint`` from +amplitude to -amplitude, return."""
+
+    def __init__(self, cfg: ArcConfig, t0_s: float) -> None:
+        q = list(cfg.pose)
+        q[cfg.joint] = cfg.amplitude_rad
+        super().__init__(cfg, t0_s, tuple(q))
+        self._bins: dict[int, int] = {}
+
+    @property
+    def progress(self) -> float:
+        """0..1 over the sweep (the approach counts as 0)."""
+        if self.phase in (Phase.DONE, Phase.RETURN):
+            return 1.0
+        if self.phase is not Phase.SWEEP or not self._rows:
+            return 0.0
+        span = 2 * self.cfg.amplitude_rad
+        return min(1.0, (self.cfg.amplitude_rad - self._rows[-1][0]) / span)
+
+    def _sample_target(self, dt_s: float, start: tuple[float, ...],
+                       q: tuple[float, ...]) -> tuple[tuple[float, ...], bool]:
+        c = self.cfg
+        s = c.amplitude_rad - c.speed_rad_s * dt_s
+        tgt = list(start)
+        tgt[c.joint] = max(-c.amplitude_rad, s)
+        return tuple(tgt), s <= -c.amplitude_rad and abs(q[c.joint] + c.amplitude_rad) < c.tolerance_rad
+
+    def _keep(self, q: tuple[float, ...]) -> bool:
+        """Binned per degree of the measured joint angle, at most ``samples_per_degree`` each."""
+        b = round(math.degrees(q[self.cfg.joint]))
+        n = self._bins.get(b, 0)
+        if n >= self.cfg.samples_per_degree:
+            return False
+        self._bins[b] = n + 1
+        return True
 
     def check_limits(self, q_min: tuple[float, ...], q_max: tuple[float, ...]) -> str | None:
         """Why the arc cannot run within these joint limits, or None."""
@@ -145,26 +194,6 @@ class ArcRoutine:
                 return (f"calibration pose joint {j + 1} = {v:.3f} rad (sweep {ext[0]:.3f}.."
                         f"{ext[1]:.3f}) is outside the limits {lo:.3f}..{hi:.3f} minus 0.05 rad")
         return None
-
-    def record(self, q: tuple[float, ...], wrench: tuple[float, ...],
-               rotation: NDArray[np.float64], fresh: bool = True) -> None:
-        """Keep a sample during the sweep (binned per degree of the measured joint angle).
-
-        ``fresh`` False (the wrench is older than the sensor's stale limit) skips and counts it:
-        a frozen reading must never enter the fit."""
-        if self.phase is not Phase.SWEEP:
-            return
-        if not fresh or not all(math.isfinite(x) for x in wrench):
-            self.stale_skipped += 1
-            return
-        x = q[self.cfg.joint]
-        b = round(math.degrees(x))
-        n = self._bins.get(b, 0)
-        if n >= self.cfg.samples_per_degree:
-            return
-        self._bins[b] = n + 1
-        self._rows.append((x, *wrench))
-        self._rots.append(np.asarray(rotation, dtype=float)[:3, :3].copy())
 
     def validate(self) -> str | None:
         """Why the recorded arc must not be fitted, or None (checked before anything is saved)."""
@@ -180,41 +209,22 @@ class ArcRoutine:
             return f"the wrench readings repeat ({100 * distinct:.0f} % distinct): sensor frozen?"
         return None
 
-    def samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """((N, 7) joint angle + Fx..Tz, (N, 3, 3) R_base_sensor) for ``fit_arc``."""
-        return np.array(self._rows, dtype=float), np.array(self._rots, dtype=float)
 
-
-class BiasHold:
+class BiasHold(_Routine):
     """
     Re-bias in a known pose (CRF's bias update): average the contact-free sensor for
     ``rebias_s``; FK makes the pose known, so the tool's gravity load is removed exactly and the
     remainder is the new bias (``gravity_fit.rebias``).
 
     ``pose`` given (the calibration pose by default): ramp there, settle, sample, ramp back, like
-    the arc.  ``pose`` None: hold where the arm stands (no motion).  Same interface as
-    :class:`ArcRoutine`; samples are taken in ``Phase.SWEEP``.
+    the arc.  ``pose`` None: hold where the arm stands (no motion).
     """
 
     def __init__(self, cfg: ArcConfig, t0_s: float, pose: tuple[float, ...] | None) -> None:
-        self.cfg = cfg
+        super().__init__(cfg, t0_s, pose)
         self.pose = pose
-        self.phase = Phase.APPROACH if pose is not None else Phase.SETTLE
-        self.reason = ""
-        self._t0 = self._t_phase = self._t_now = t0_s
-        self._home: tuple[float, ...] | None = None
+        self._t_now = t0_s
         self._qs: list[tuple[float, ...]] = []
-        self._rows: list[tuple[float, ...]] = []
-        self._rots: list[NDArray[np.float64]] = []
-        self.stale_skipped = 0
-
-    @property
-    def sweep_done(self) -> bool:
-        return self.phase in (Phase.RETURN, Phase.DONE)
-
-    @property
-    def active(self) -> bool:
-        return self.phase in (Phase.APPROACH, Phase.SETTLE, Phase.SWEEP, Phase.RETURN)
 
     @property
     def progress(self) -> float:
@@ -224,9 +234,17 @@ class BiasHold:
             return 0.0
         return min(1.0, (self._t_now - self._t_phase) / self.cfg.rebias_s)
 
-    def abort(self, reason: str) -> None:
-        if self.active:
-            self.phase, self.reason = Phase.ABORTED, reason
+    def target(self, t_s: float, q: tuple[float, ...]) -> tuple[float, ...] | None:
+        self._t_now = t_s
+        return super().target(t_s, q)
+
+    def _sample_target(self, dt_s: float, start: tuple[float, ...],
+                       q: tuple[float, ...]) -> tuple[tuple[float, ...], bool]:
+        return start, dt_s >= self.cfg.rebias_s
+
+    def _keep(self, q: tuple[float, ...]) -> bool:
+        self._qs.append(tuple(q))
+        return True
 
     def check_limits(self, q_min: tuple[float, ...], q_max: tuple[float, ...]) -> str | None:
         """Why the re-bias pose is not reachable within these limits, or None."""
@@ -237,49 +255,6 @@ class BiasHold:
                 return (f"re-bias pose joint {j + 1} = {v:.3f} rad is outside the limits "
                         f"{q_min[j]:.3f}..{q_max[j]:.3f} minus 0.05 rad")
         return None
-
-    def target(self, t_s: float, q: tuple[float, ...]) -> tuple[float, ...] | None:
-        """Joint target for this tick, or None when the routine is over."""
-        c = self.cfg
-        self._t_now = t_s
-        if self._home is None:
-            self._home = tuple(q)
-        hold = self.pose if self.pose is not None else self._home
-        if self.active and t_s - self._t0 > c.timeout_s:
-            self.abort(f"timed out after {c.timeout_s:.0f} s")
-        if self.phase is Phase.APPROACH:
-            if max(abs(a - b) for a, b in zip(q, hold, strict=True)) < c.tolerance_rad:
-                self.phase, self._t_phase = Phase.SETTLE, t_s
-                return hold
-            return _ramp(self._home, hold, t_s - self._t0, c.approach_speed_rad_s)
-        if self.phase is Phase.SETTLE:
-            if t_s - self._t_phase >= c.settle_s:
-                self.phase, self._t_phase = Phase.SWEEP, t_s
-            return hold
-        if self.phase is Phase.SWEEP:
-            if t_s - self._t_phase >= c.rebias_s:
-                if self.pose is None:
-                    self.phase = Phase.DONE
-                    return None
-                self.phase, self._t_phase = Phase.RETURN, t_s
-            return hold
-        if self.phase is Phase.RETURN:
-            if max(abs(a - b) for a, b in zip(q, self._home, strict=True)) < c.tolerance_rad:
-                self.phase = Phase.DONE
-                return None
-            return _ramp(hold, self._home, t_s - self._t_phase, c.approach_speed_rad_s)
-        return None
-
-    def record(self, q: tuple[float, ...], wrench: tuple[float, ...],
-               rotation: NDArray[np.float64], fresh: bool = True) -> None:
-        if self.phase is not Phase.SWEEP:
-            return
-        if not fresh or not all(math.isfinite(x) for x in wrench):
-            self.stale_skipped += 1
-            return
-        self._qs.append(tuple(q))
-        self._rows.append((q[self.cfg.joint], *wrench))
-        self._rots.append(np.asarray(rotation, dtype=float)[:3, :3].copy())
 
     def validate(self) -> str | None:
         """Why the reading must not become the bias, or None."""
@@ -298,9 +273,9 @@ class BiasHold:
             return "the wrench reading does not change at all: sensor frozen?"
         return None
 
-    def samples(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """((N, 7) joint angle + Fx..Tz, (N, 3, 3) R_base_sensor)."""
-        return np.array(self._rows, dtype=float), np.array(self._rots, dtype=float)
+
+def _dist(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    return max(abs(x - y) for x, y in zip(a, b, strict=True))
 
 
 def _ramp(a: tuple[float, ...] | None, b: tuple[float, ...], dt_s: float,
@@ -308,7 +283,7 @@ def _ramp(a: tuple[float, ...] | None, b: tuple[float, ...], dt_s: float,
     """Straight joint-space line from a to b at ``speed_rad_s`` (the slowest joint sets it)."""
     if a is None:
         return b
-    span = max(abs(y - x) for x, y in zip(a, b, strict=True))
+    span = _dist(a, b)
     if span < 1e-9:
         return b
     f = min(1.0, speed_rad_s * dt_s / span)

@@ -8,8 +8,15 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from teleopd.messages import JointCommand, JointState
 from teleopd.pipeline.calibration_arc import ArcConfig, ArcRoutine, BiasHold, Phase
+from teleopd.pipeline.joint_control import ControlConfig, JointController
+from teleopd.sim.devices.powerball_smp import SteppedArm
+
+from .test_joint_control import Q_MAX, Q_MIN, LoopResult, _assert_safe
 
 DT = 0.004
 LIMITS = ((-2.8,) * 6, (2.8,) * 6)
@@ -74,7 +81,7 @@ class TestBiasHold:
         home = (0.4, -0.2, 0.9, 0.1, 0.3, 0.0)
         r = BiasHold(ArcConfig(), 0.0, None)
         path, phases = _drive(r, home)
-        assert phases == [Phase.SETTLE, Phase.SWEEP, Phase.DONE]
+        assert phases == [Phase.SETTLE, Phase.SWEEP, Phase.RETURN, Phase.DONE]  # returns in place
         assert all(p == home for p in path)
         assert r.validate() is None
 
@@ -86,7 +93,7 @@ class TestBiasHold:
             r.target(k * DT, tuple(q))
             q[0] = 0.1 * k * DT  # somebody pushes the arm: 0.1 rad/s
             r.record(tuple(q), (1.0 + 0.001 * k, 0, 0, 0, 0, 0), np.eye(3))
-        assert r.phase is Phase.DONE
+        assert r.sweep_done
         why = r.validate()
         assert why is not None and "moved" in why
 
@@ -116,3 +123,54 @@ class TestBiasHold:
         r = BiasHold(ArcConfig(), 0.0, (0.0, 0.0, 2.79, 0.0, 0.0, 0.0))
         assert "outside the limits" in (r.check_limits(*LIMITS) or "")
         assert BiasHold(ArcConfig(), 0.0, None).check_limits(*LIMITS) is None
+
+
+def _closed_loop(routine: ArcRoutine | BiasHold, q0: tuple[float, ...],
+                 t_max_s: float = 90.0) -> tuple[LoopResult, tuple[float, ...]]:
+    """The routine's targets through the real controller into the simulated arm's trip logic."""
+    cfg = ControlConfig()
+    dt = 1.0 / cfg.rate_hz
+    arm = SteppedArm(dt, initial_q=q0)
+    ctl = JointController(cfg, Q_MIN, Q_MAX)
+    ctl.resume()
+    res, prev, k = LoopResult(), [0.0] * 6, 0
+    q = q0
+    while routine.active and k * dt < t_max_s:
+        q, qd = arm.state()
+        t_ns = int(k * dt * 1e9)
+        js = JointState(t_ns=t_ns, seq=k, position=q, velocity=qd)  # type: ignore[arg-type]
+        tgt = routine.target(k * dt, q)
+        out = ctl.step(t_ns, tgt, 0.0, js) if tgt is not None else ctl.step(t_ns, q, 0.0, js)
+        v = out.command.velocity
+        for j in range(6):
+            if abs(v[j]) > cfg.max_velocity[j] * (1 + 1e-9):
+                res.violations.append(f"k={k} j={j + 1} |v|={v[j]}")
+            if abs(v[j] - prev[j]) > cfg.max_acceleration[j] * dt * (1 + 1e-9) + 1e-12:
+                res.violations.append(f"k={k} j={j + 1} dv={v[j] - prev[j]}")
+            res.q_min_seen[j] = min(res.q_min_seen[j], q[j])
+            res.q_max_seen[j] = max(res.q_max_seen[j], q[j])
+        prev = list(v)
+        sent = arm.command(v)
+        ctl.sent(JointCommand(t_ns=t_ns, seq=k, velocity=sent))  # type: ignore[arg-type]
+        arm.advance()
+        k += 1
+    res.cycles, res.trips = k, arm.trips
+    return res, q
+
+
+_start = st.tuples(*[st.floats(-2.2, 2.2) for _ in range(6)])
+
+
+class TestRoutinesStayInsideLimits:
+    """Every routine that moves the arm (arc, re-bias at a pose, re-bias here), closed loop."""
+
+    @settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(_start, st.sampled_from(("arc", "rebias", "rebias_here")))
+    def test_no_limit_crossed_and_back_home(self, q0: tuple[float, ...], kind: str) -> None:
+        cfg = ArcConfig(speed_rad_s=0.8, approach_speed_rad_s=1.0)
+        routine = (ArcRoutine(cfg, 0.0) if kind == "arc" else
+                   BiasHold(cfg, 0.0, cfg.pose if kind == "rebias" else None))
+        res, q_end = _closed_loop(routine, q0)
+        _assert_safe(res)
+        assert routine.phase is Phase.DONE, (kind, routine.phase, routine.reason)
+        assert max(abs(a - b) for a, b in zip(q_end, q0, strict=True)) < 2 * cfg.tolerance_rad
