@@ -4,8 +4,8 @@ killed node each stop the arm (brakes on, zero commands) with a named fault in t
 ``teleopctl status`` shows and in the log; motion resumes only after reset, enable and a fresh
 deadman press.
 
-The daemon runs in-process (``serve`` with its own shutdown trigger) so the test can reach
-the wire-level simulators' fault injection.
+The daemon runs in-process (``tests.inprocess``) so the test can reach the wire-level
+simulators' fault injection.
 """
 
 from __future__ import annotations
@@ -20,27 +20,13 @@ import structlog
 from structlog.testing import capture_logs
 
 from teleopd import config
-from teleopd.daemon import Daemon, serve
-from teleopd.zenoh_config import free_loopback_port
+from teleopd.daemon import Daemon
+from tests.inprocess import serving, sim_config, until
 
 
 def _config(tmp: Path) -> config.Config:
-    port = free_loopback_port()
-    text = config.default_sim_text()
-    text = text.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]')
-    text = text.replace('prefix = "teleopd/sim"', 'prefix = "teleopd/test-faults"')
-    text = text.replace('state_dir = "~/.local/state/teleopd-sim"', f'state_dir = "{tmp}"')
-    text = text.replace("calibrate_if_missing = true", "calibrate_if_missing = false")
-    return config.loads(text, "faults.toml")
-
-
-async def _until(pred: Callable[[], bool], timeout_s: float, what: str, d: Daemon) -> None:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return
-        await asyncio.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}: {d.status()}")
+    return sim_config(tmp, "teleopd/test-faults",
+                      ("calibrate_if_missing = true", "calibrate_if_missing = false"))
 
 
 async def _engage(d: Daemon) -> None:
@@ -54,8 +40,8 @@ async def _engage(d: Daemon) -> None:
     d.operator.set_deadman(False)
     await asyncio.sleep(0.15)
     d.operator.set_deadman(True)
-    await _until(lambda: d.sm.state.value == "teleop", 5.0, "teleop", d)
-    await _until(lambda: max(abs(v) for v in d.ch.commands.peek().velocity) > 1e-3,  # type: ignore[union-attr]
+    await until(lambda: d.sm.state.value == "teleop", 5.0, "teleop", d)
+    await until(lambda: max(abs(v) for v in d.ch.commands.peek().velocity) > 1e-3,  # type: ignore[union-attr]
                  15.0, "the arm moving", d)
 
 
@@ -66,11 +52,7 @@ def _arm_stopped(d: Daemon) -> bool:
 
 
 async def _scenario(cfg: config.Config, results: dict[str, Any]) -> None:
-    trigger = asyncio.Event()
-    ready: asyncio.Future[Daemon] = asyncio.get_running_loop().create_future()
-    task = asyncio.create_task(serve(cfg, shutdown_trigger=trigger, on_ready=ready.set_result))
-    d = await asyncio.wait_for(ready, 20.0)
-    try:
+    async with serving(cfg, results) as d:
         arm_sim = d.sim.device("arm")  # type: ignore[union-attr]
         faults: dict[str, tuple[Callable[[], None], str, Callable[[], None]]] = {
             "error": (lambda: arm_sim.inject_error(3, "TOO_FAST"), "joint3:", lambda: None),
@@ -85,8 +67,8 @@ async def _scenario(cfg: config.Config, results: dict[str, Any]) -> None:
                 abs(v) for v in d.ch.commands.peek().velocity) > 1e-3  # type: ignore[union-attr]
             t0 = time.monotonic()
             inject()
-            await _until(lambda: d.sm.state.value == "fault", 2.0, f"fault state ({name})", d)
-            await _until(lambda: _arm_stopped(d), 2.0, f"arm stopped ({name})", d)
+            await until(lambda: d.sm.state.value == "fault", 2.0, f"fault state ({name})", d)
+            await until(lambda: _arm_stopped(d), 2.0, f"arm stopped ({name})", d)
             st = d.status()
             results[name] = {"faults": st["faults"], "state": st["daemon"]["state"],
                              "moving_before": moving, "t_stop_s": time.monotonic() - t0,
@@ -95,9 +77,6 @@ async def _scenario(cfg: config.Config, results: dict[str, Any]) -> None:
             await asyncio.sleep(0.3)
             if name == "killed":
                 break
-    finally:
-        trigger.set()
-        results["rc"] = await asyncio.wait_for(task, 10.0)
 
 
 class TestArmFaultsThroughDaemon:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,27 +16,13 @@ import structlog
 from structlog.testing import capture_logs
 
 from teleopd import config
-from teleopd.daemon import Daemon, serve
-from teleopd.zenoh_config import free_loopback_port
+from teleopd.daemon import Daemon
+from tests.inprocess import serving, sim_config, until
 
 
 def _config(tmp: Path) -> config.Config:
-    port = free_loopback_port()
-    text = config.default_sim_text()
-    text = text.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]')
-    text = text.replace('prefix = "teleopd/sim"', 'prefix = "teleopd/test-ft-loss"')
-    text = text.replace('state_dir = "~/.local/state/teleopd-sim"', f'state_dir = "{tmp}"')
-    text = text.replace("speed_rad_s = 0.5", "speed_rad_s = 0.8")   # a shorter start-up arc
-    return config.loads(text, "ft-loss.toml")
-
-
-async def _until(pred: Callable[[], bool], timeout_s: float, what: str, d: Daemon) -> None:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return
-        await asyncio.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}: {d.sm.state.value} {d.sm.reason}")
+    return sim_config(tmp, "teleopd/test-ft-loss",
+                      ("speed_rad_s = 0.5", "speed_rad_s = 0.8"))   # a shorter start-up arc
 
 
 def _moving(d: Daemon) -> bool:
@@ -46,24 +31,20 @@ def _moving(d: Daemon) -> bool:
 
 
 async def _scenario(cfg: config.Config, out: dict[str, Any]) -> None:
-    trigger = asyncio.Event()
-    ready: asyncio.Future[Daemon] = asyncio.get_running_loop().create_future()
-    task = asyncio.create_task(serve(cfg, shutdown_trigger=trigger, on_ready=ready.set_result))
-    d = await asyncio.wait_for(ready, 20.0)
-    try:
+    async with serving(cfg, out) as d:
         ft_sim = d.sim.device("ft")  # type: ignore[union-attr]
         # start-up arc, then the scripted operator engages; hold the handle from here on
-        await _until(lambda: d.ch.wrench.latest(0.1) is not None, 90.0, "a compensated wrench", d)
+        await until(lambda: d.ch.wrench.latest(0.1) is not None, 90.0, "a compensated wrench", d)
         d.operator.set_deadman(False)
         await asyncio.sleep(0.2)
         d.operator.set_deadman(True)
-        await _until(lambda: d.sm.state.value == "teleop" and _moving(d), 20.0, "teleop, moving", d)
+        await until(lambda: d.sm.state.value == "teleop" and _moving(d), 20.0, "teleop, moving", d)
         t0 = time.monotonic()
         ft_sim.silence(True)
-        await _until(lambda: d.sm.state.value == "enabled", 3.0, "disengaged on F/T loss", d)
+        await until(lambda: d.sm.state.value == "enabled", 3.0, "disengaged on F/T loss", d)
         out["t_disengage_s"] = time.monotonic() - t0
         out["reason"] = d.sm.reason
-        await _until(lambda: not _moving(d), 3.0, "the arm stopped", d)
+        await until(lambda: not _moving(d), 3.0, "the arm stopped", d)
         # the handle is still held: no re-engage without a fresh press
         await asyncio.sleep(0.5)
         out["state_while_held"] = d.sm.state.value
@@ -71,14 +52,11 @@ async def _scenario(cfg: config.Config, out: dict[str, Any]) -> None:
         d.operator.set_deadman(False)
         await asyncio.sleep(0.2)
         d.operator.set_deadman(True)
-        await _until(lambda: d.sm.state.value == "teleop", 5.0, "re-engaged without F/T", d)
+        await until(lambda: d.sm.state.value == "teleop", 5.0, "re-engaged without F/T", d)
         await asyncio.sleep(1.0)
         out["state_after_reengage"] = d.sm.state.value
         out["ft_faults"] = list(d.ft.health().faults)  # type: ignore[union-attr]
         ft_sim.silence(False)
-    finally:
-        trigger.set()
-        out["rc"] = await asyncio.wait_for(task, 10.0)
 
 
 def test_ft_loss_disengages_once_and_a_fresh_press_goes_on(tmp_path: Path) -> None:

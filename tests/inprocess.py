@@ -1,0 +1,53 @@
+"""
+The daemon in-process on the simulated rig (``serve`` with its own shutdown trigger), so a test
+can reach the wire-level simulators' fault injection and the simulated operator.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from teleopd import config
+from teleopd.daemon import Daemon, serve
+from teleopd.zenoh_config import free_loopback_port
+
+
+def sim_config(tmp: Path, prefix: str, *replace: tuple[str, str]) -> config.Config:
+    """The packaged simulated rig on a free loopback port and ``tmp`` as state directory."""
+    port = free_loopback_port()
+    text = config.default_sim_text()
+    for old, new in (('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]'),
+                     ('prefix = "teleopd/sim"', f'prefix = "{prefix}"'),
+                     ('state_dir = "~/.local/state/teleopd-sim"', f'state_dir = "{tmp}"'),
+                     *replace):
+        assert old in text, old
+        text = text.replace(old, new)
+    return config.loads(text, f"{prefix.replace('/', '-')}.toml")
+
+
+async def until(pred: Callable[[], bool], timeout_s: float, what: str, d: Daemon) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return
+        await asyncio.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}: {d.sm.state.value} ({d.sm.reason}); "
+                         f"{d.status()}")
+
+
+@asynccontextmanager
+async def serving(cfg: config.Config, out: dict[str, object]) -> AsyncIterator[Daemon]:
+    """The running daemon; on exit it is shut down and its exit code stored in ``out["rc"]``."""
+    trigger = asyncio.Event()
+    ready: asyncio.Future[Daemon] = asyncio.get_running_loop().create_future()
+    task = asyncio.create_task(serve(cfg, shutdown_trigger=trigger, on_ready=ready.set_result))
+    d = await asyncio.wait_for(ready, 20.0)
+    try:
+        yield d
+    finally:
+        trigger.set()
+        out["rc"] = await asyncio.wait_for(task, 10.0)
