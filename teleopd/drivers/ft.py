@@ -23,6 +23,11 @@ class ForceTorqueDriver(Driver):
     def poll(self) -> None:
         """Request the next sample (polled sensors); non-blocking."""
 
+    def faults(self) -> tuple[str, ...]:
+        """Named faults now: the part of ``health()`` the control tick checks, so a driver
+        should answer it without building the whole health report."""
+        return self.health().faults
+
     def calibration_matrix(self) -> tuple[tuple[float, ...], ...]:
         """6x6 gauge->wrench matrix (rows Fx..Tz) in the SENSOR frame, already in N / N·m per count."""
         raise NotImplementedError

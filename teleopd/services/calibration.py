@@ -152,8 +152,8 @@ def on_tick(d: Daemon, law: ArmLaw, js: JointState | None) -> None:
     if job is None or job.closed:
         return
     r = job.routine
-    if r.active and d.ft is not None and d.ft.health().faults:
-        r.abort("F/T sensor fault: " + ", ".join(d.ft.health().faults))
+    if r.active and d.ft is not None and (ft_faults := d.ft.faults()):
+        r.abort("F/T sensor fault: " + ", ".join(ft_faults))
     if r.phase is Phase.SWEEP and js is not None:
         pipe = d.ft_pipeline  # type: ignore[attr-defined]
         fresh = (time.monotonic_ns() - pipe.last_raw_t_ns) * 1e-9 <= d.root.safety.wrench_max_age_s

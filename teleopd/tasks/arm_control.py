@@ -99,7 +99,7 @@ class FtLossWatch:
         d = self.d
         if d.ft is None:
             return None
-        faults = [f for f in d.ft.health().faults if f.startswith("ft:")]
+        faults = [f for f in d.ft.faults() if f.startswith("ft:")]
         fresh = d.ch.wrench.latest(d.root.safety.ft_loss_s) is not None
         ok = fresh and not faults
         was_ok, self._ok = self._ok, ok

@@ -73,6 +73,8 @@ def _exercise(drv: Driver) -> None:
     elif isinstance(drv, ForceTorqueDriver):
         drv.poll()
         drv.read()
+        if drv.active:   # the per-tick fault check agrees with the full report
+            assert set(drv.faults()) == set(drv.health().faults)
     elif isinstance(drv, ThermometerDriver):
         drv.read()
     elif isinstance(drv, MasterLink):
