@@ -70,7 +70,6 @@ class Daemon:
         self.ch = Channels()
         self.sm = TeleopStateMachine()
         self.tickers: dict[str, Ticker] = {}
-        self.control_info: dict[str, Any] = {}
         self.faults: list[str] = []
         self.notifier = SystemdNotifier()
         self.extra_tasks: list[tuple[str, Callable[[], Awaitable[None]]]] = []
@@ -181,9 +180,8 @@ class Daemon:
 
     # -- status --------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
-        from teleopd.tasks.status import summary
+        from teleopd.tasks.status import control_figures
 
-        summary(self)   # control figures of this instant, consistent with the state below
         devices: dict[str, dict[str, Any]] = {}
         for key, drv in self.drivers.items():
             sec = getattr(self.root, key)
@@ -197,7 +195,7 @@ class Daemon:
                        "engaged": self.sm.state.value == "teleop", "message": self.sm.reason},
             "tasks": {n: t.stats().as_dict() for n, t in self.tickers.items()},
             "devices": devices,
-            "control": dict(self.control_info),
+            "control": control_figures(self),   # of this instant, like the state above
             "faults": faults,
         }
 

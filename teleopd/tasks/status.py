@@ -18,26 +18,32 @@ if TYPE_CHECKING:
 log = structlog.get_logger(__name__, task="status")
 
 
+def control_figures(d: Daemon) -> dict[str, Any]:
+    """Controller diagnostics and the contact wrench as of now (status replies, status line)."""
+    law = getattr(d, "law", None)
+    out: dict[str, Any] = law.diagnostics() if law is not None else {}
+    w = d.ch.wrench.peek()
+    if w is not None:
+        f = w.force
+        out["contact_force_n"] = round(math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2), 1)
+        out["wrench_base"] = [round(x, 3) for x in (*w.force, *w.torque)]
+    return out
+
+
 def summary(d: Daemon) -> dict[str, Any]:
     """The figures of the periodic status line."""
     out: dict[str, Any] = {"state": d.sm.state.value}
     for name, t in d.tickers.items():
         s = t.stats()
         out[f"{name}_hz"] = round(s.actual_hz, 1)
-    law = getattr(d, "law", None)
-    if law is not None:
-        diag = law.diagnostics()
-        d.control_info = diag
+    c = control_figures(d)
+    if getattr(d, "law", None) is not None:
         for key, src in (("track_err_mrad", "tracking_error_rad"), ("tip_err_mm", "tip_error_m")):
-            v = diag.get(src)
+            v = c.get(src)
             # not tracking (holding, disengaged): no figure rather than NaN
             out[key] = round(1000 * v, 1) if v is not None and math.isfinite(v) else None
-    w = d.ch.wrench.peek()
-    if w is not None:
-        f = w.force
-        out["contact_n"] = round(math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2), 1)
-        d.control_info["contact_force_n"] = out["contact_n"]
-        d.control_info["wrench_base"] = [round(x, 3) for x in (*w.force, *w.torque)]
+    if "contact_force_n" in c:
+        out["contact_n"] = c["contact_force_n"]
     temp = d.ch.temperature.peek()
     if temp is not None:
         out["temp_c"] = round(temp.celsius, 2)
