@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from teleopd.pipeline.ik import rotation_angle
 from teleopd.pipeline.kinematics import TransformConfig
 
 __all__ = [
@@ -312,8 +313,7 @@ class Telemapper:
                 if not cfg.relative:
                     t = self._cart(p, master.quaternion)
                     dist = float(np.linalg.norm(t[:3, 3] - s0[:3, 3]))
-                    cos = (float(np.trace(t[:3, :3].T @ s0[:3, :3])) - 1.0) / 2.0
-                    ang = math.acos(max(-1.0, min(1.0, cos)))
+                    ang = rotation_angle(t, s0)
                     if dist > cfg.absolute_engage_max_m or ang > cfg.absolute_engage_max_rad:
                         raise _TooFar(f"absolute mode: the master maps {dist:.3f} m / {ang:.3f} rad "
                                       f"from the slave tool (limits {cfg.absolute_engage_max_m:g} m "

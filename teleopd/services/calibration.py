@@ -33,6 +33,7 @@ import numpy as np
 import structlog
 
 from teleopd.pipeline.calibration_arc import ArcConfig, ArcRoutine, BiasHold, Phase
+from teleopd.pipeline.compensation import Compensation
 from teleopd.pipeline.gravity_fit import (
     FtCalibration,
     arc_residuals,
@@ -277,17 +278,17 @@ def _rebias_and_save(d: Daemon, samples: np.ndarray, rotations: np.ndarray,
     if old.thermal is not None and temp is None:
         raise ValueError("no valid sensor temperature: the thermal model needs one to re-anchor; "
                          "nothing saved")
-    new = rebias(old, samples[:, 1:], rotations, temperature_c=temp)  # per-sample orientation
-    # what the current calibration predicts the bias is now (thermal trend included)
-    expected = np.asarray(old.bias, dtype=float)
-    if old.thermal is not None and old.temperature_c is not None and temp is not None:
-        slope = np.array([a.slope_per_c if a.included else 0.0 for a in old.thermal.axes])
-        expected = expected + slope * (temp - old.temperature_c)
-    change = float(np.linalg.norm(np.asarray(new.bias[:3]) - expected[:3]))
+    # the contact the current calibration (thermal trend included) sees in these samples: the
+    # bias change a re-bias would make; drift is small, a large one is a touching tool
+    comp = Compensation(old, d.ft_pipeline.cfg.compensation)  # type: ignore[attr-defined]
+    contact = np.mean([comp(w, r, temp).wrench[:3] for w, r in zip(samples[:, 1:], rotations,
+                                                                     strict=True)], axis=0)
+    change = float(np.linalg.norm(contact))
     if change > cfg.rebias_max_change_n:
         raise ValueError(f"the bias would move by {change:.1f} N (limit "
                          f"{cfg.rebias_max_change_n:.1f} N): is the tool touching something? "
                          "nothing saved")
+    new = rebias(old, samples[:, 1:], rotations, temperature_c=temp)  # per-sample orientation
     path = calibration_path(d)
     new.save(path)
     return {"ok": True, "calibration": new, "file": str(path), "mode": "rebias",
