@@ -3,8 +3,8 @@
 
 Ctrl-C aborts the arc (the arm decelerates within its limits), so the command is safe to
 interrupt.  ``--thermal`` records one arc for the thermal model (repeat during a warm-up),
-``--thermal-fit`` fits it, ``--rebias`` re-biases in the calibration pose (``--rebias-here``: where the arm stands, no
-motion), ``--abort`` / ``--status`` do what they say.
+``--thermal-fit`` fits it, ``--rebias`` re-biases in the calibration pose (``--rebias-here``:
+where the arm stands, no motion), ``--abort`` / ``--status`` do what they say.
 """
 
 from __future__ import annotations

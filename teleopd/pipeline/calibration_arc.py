@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 import pydantic
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 Vec6 = tuple[float, float, float, float, float, float]
 
@@ -120,8 +120,8 @@ class _Routine:
         return None
 
     def record(self, q: tuple[float, ...], wrench: tuple[float, ...],
-               rotation: NDArray[np.float64], fresh: bool = True) -> None:
-        """Keep a sample while sampling.
+               rotation: ArrayLike, fresh: bool = True) -> None:
+        """Keep a sample while sampling (``rotation``: R_base_sensor, 3x3 or a 4x4 pose).
 
         ``fresh`` False (the wrench is older than the sensor's stale limit) skips and counts it:
         a frozen reading must never enter the fit."""

@@ -158,7 +158,7 @@ def on_tick(d: Daemon, law: ArmLaw, js: JointState | None) -> None:
     if r.phase is Phase.SWEEP and js is not None:
         pipe = d.ft_pipeline  # type: ignore[attr-defined]
         fresh = (time.monotonic_ns() - pipe.last_raw_t_ns) * 1e-9 <= d.root.safety.wrench_max_age_s
-        r.record(js.position, pipe.last_raw_flange, pipe.kin.fk_sensor(js.position), fresh)
+        r.record(js.position, pipe.last_raw_flange, pipe.kin.sensor_rotation(js.position), fresh)
         t = d.ch.temperature.peek()
         if t is not None and t.valid:
             job.temps.append(t.celsius)
