@@ -30,19 +30,19 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from teleopd.messages import FtRaw, JointCommand, JointState, Temperature
-from teleopd.pipeline.compensation import Compensation
-from teleopd.pipeline.ft_calibration import FtConversion
-from teleopd.pipeline.ft_stage import FtPipeline, FtPipelineConfig
-from teleopd.pipeline.gravity_fit import fit_arc
-from teleopd.pipeline.kalman import (
+from teleopd.core.messages import FtRaw, JointCommand, JointState, Temperature
+from teleopd.pipeline.ft.compensation import Compensation
+from teleopd.pipeline.ft.conversion import FtConversion
+from teleopd.pipeline.ft.stage import FtPipeline, FtPipelineConfig
+from teleopd.pipeline.ft.gravity_fit import fit_arc
+from teleopd.pipeline.ft.kalman import (
     AdaptiveKalman,
     ThesisKalman,
     rise_time_63,
     run_filter,
     vibration,
 )
-from teleopd.pipeline.kinematics import KinematicsConfig, PowerballKinematics
+from teleopd.pipeline.kinematics.powerball import KinematicsConfig, PowerballKinematics
 from tests import thesis_data
 
 RATE = thesis_data.FT_RATE_HZ

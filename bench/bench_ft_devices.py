@@ -35,9 +35,9 @@ sys.path.insert(0, str(ROOT))
 
 import can  # noqa: E402
 
-from teleopd.drivers import ds18b20_line as line  # noqa: E402
-from teleopd.drivers import ftm115_codec as codec  # noqa: E402
-from teleopd.drivers.ftm115 import Ftm115, Ftm115Config  # noqa: E402
+from teleopd.drivers.arduino_ds18b20 import line  # noqa: E402
+from teleopd.drivers.ftm115 import codec  # noqa: E402
+from teleopd.drivers.ftm115.driver import Ftm115, Ftm115Config  # noqa: E402
 from teleopd.sim.devices.ftm115 import Ftm115Simulator  # noqa: E402
 from teleopd.sim.model import RigModel, RigModelConfig  # noqa: E402
 

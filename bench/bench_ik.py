@@ -29,8 +29,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from teleopd.pipeline.ik import rotation_angle  # noqa: E402
-from teleopd.pipeline.kinematics import PowerballKinematics  # noqa: E402
+from teleopd.pipeline.kinematics.ik import rotation_angle  # noqa: E402
+from teleopd.pipeline.kinematics.powerball import PowerballKinematics  # noqa: E402
 
 TOL = 1e-5
 

@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hypothesis import HealthCheck, Phase, given, settings  # noqa: E402
 
-from teleopd.pipeline.joint_control import ControlConfig  # noqa: E402
+from teleopd.pipeline.control.joint_control import ControlConfig  # noqa: E402
 from tests.pipeline.test_joint_control import Q_MAX, Q_MIN, run_stream, streams  # noqa: E402
 
 

@@ -32,8 +32,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from teleopd.messages import JointState  # noqa: E402
-from teleopd.pipeline.joint_control import ControlConfig, JointController  # noqa: E402
+from teleopd.core.messages import JointState  # noqa: E402
+from teleopd.pipeline.control.joint_control import ControlConfig, JointController  # noqa: E402
 from teleopd.sim.devices.powerball_smp import SteppedArm  # noqa: E402
 
 Q0 = (0.0, -0.495, 0.699, 0.0, 1.947, 0.0)
@@ -106,8 +106,8 @@ async def _driver_io(seconds: float) -> tuple[float, float, int]:
     import asyncio
     import uuid
 
-    from teleopd.drivers.powerball_smp import PowerballSmp, PowerballSmpConfig
-    from teleopd.messages import JointCommand
+    from teleopd.drivers.powerball_smp.driver import PowerballSmp, PowerballSmpConfig
+    from teleopd.core.messages import JointCommand
     from teleopd.sim.devices.powerball_smp import PowerballSimulator
     from teleopd.sim.model import RigModel
 

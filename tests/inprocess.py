@@ -11,9 +11,9 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from teleopd import config
-from teleopd.daemon import Daemon, serve
-from teleopd.zenoh_config import free_loopback_port
+from teleopd.app import config
+from teleopd.app.daemon import Daemon, serve
+from teleopd.transport.zenoh_link import free_loopback_port
 
 
 def sim_config(tmp: Path, prefix: str, *replace: tuple[str, str]) -> config.Config:

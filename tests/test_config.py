@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from teleopd import config
-from teleopd.errors import ConfigError
+from teleopd.app import config
+from teleopd.core.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -21,9 +21,9 @@ from typing import Any
 
 import pytest
 
-from teleopd.config import default_sim_text
+from teleopd.app.config import default_sim_text
 from teleopd.ctl.client import AdminClient, NoDaemon
-from teleopd.zenoh_config import free_loopback_port
+from teleopd.transport.zenoh_link import free_loopback_port
 
 PREFIX = "teleopd/test-daemon"
 
@@ -78,9 +78,9 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
     port = free_loopback_port()
     cfg = tmp / "sim.toml"
     cfg.write_text(sim_config(port, tmp / "state"))
-    log = tmp / "teleopd.log"
+    log = tmp / "teleopd.runtime.log"
     with log.open("w") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "teleopd.cli", "run", "--config", str(cfg),
+        proc = subprocess.Popen([sys.executable, "-m", "teleopd.app.cli", "run", "--config", str(cfg),
                                  "--log-format", "json"], stdout=fh, stderr=subprocess.STDOUT,
                                 text=True)
     d = Daemon(proc, f"tcp/127.0.0.1:{port}", log, tmp / "state")
@@ -236,7 +236,7 @@ def test_bad_config_names_key(tmp_path: Path) -> None:
     assert "arm_hz = -5" in bad
     f = tmp_path / "bad.toml"
     f.write_text(bad)
-    out = subprocess.run([sys.executable, "-m", "teleopd.cli", "check-config", str(f)],
+    out = subprocess.run([sys.executable, "-m", "teleopd.app.cli", "check-config", str(f)],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "rates.arm_hz = -5" in out.stderr
@@ -247,7 +247,7 @@ def test_unknown_driver_lists_installed(tmp_path: Path) -> None:
     """An unknown driver name is an error that lists the installed drivers."""
     f = tmp_path / "bad.toml"
     f.write_text(default_sim_text().replace('driver = "schunk-ftm115"', 'driver = "ftm-999"'))
-    out = subprocess.run([sys.executable, "-m", "teleopd.cli", "check-config", str(f)],
+    out = subprocess.run([sys.executable, "-m", "teleopd.app.cli", "check-config", str(f)],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "unknown driver 'ftm-999'" in out.stderr
@@ -261,7 +261,7 @@ def test_nested_option_error_names_path(tmp_path: Path) -> None:
     f.write_text(default_sim_text().replace(
         'channel = "sim:ft", stale_after_s = 0.1 }',
         'channel = "sim:ft", stale_after_s = 0.1, bitrate = "fast" }'))
-    out = subprocess.run([sys.executable, "-m", "teleopd.cli", "check-config", str(f)],
+    out = subprocess.run([sys.executable, "-m", "teleopd.app.cli", "check-config", str(f)],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "ft.options.bitrate = 'fast'" in out.stderr
@@ -271,7 +271,7 @@ def test_run_with_broken_config_exits_78(tmp_path: Path) -> None:
     """`teleopd run` on a broken file exits EX_CONFIG (78) so systemd does not restart-loop."""
     f = tmp_path / "bad.toml"
     f.write_text("rig = [unclosed")
-    out = subprocess.run([sys.executable, "-m", "teleopd.cli", "run", "--config", str(f)],
+    out = subprocess.run([sys.executable, "-m", "teleopd.app.cli", "run", "--config", str(f)],
                          capture_output=True, text=True, timeout=60, env=dict(os.environ))
     assert out.returncode == 78
     assert "not valid TOML" in out.stderr

@@ -19,8 +19,8 @@ from typing import Any
 import structlog
 from structlog.testing import capture_logs
 
-from teleopd import config
-from teleopd.daemon import Daemon
+from teleopd.app import config
+from teleopd.app.daemon import Daemon
 from tests.inprocess import serving, sim_config, until
 
 
@@ -33,7 +33,7 @@ async def _engage(d: Daemon) -> None:
     """Operator: enable, then release and press the deadman."""
     for name in ("reset", "enable"):
         fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
-        from teleopd.daemon import Request
+        from teleopd.app.daemon import Request
 
         d.ch.requests.put(Request(name, {}, fut))
         await asyncio.wait_for(fut, 2.0)

@@ -15,8 +15,8 @@ from typing import Any
 import structlog
 from structlog.testing import capture_logs
 
-from teleopd import config
-from teleopd.daemon import Daemon
+from teleopd.app import config
+from teleopd.app.daemon import Daemon
 from tests.inprocess import serving, sim_config, until
 
 

@@ -8,7 +8,7 @@ import sys
 
 SCRIPT = """
 import math, structlog
-from teleopd import log
+from teleopd.runtime import log
 log.setup("info", "json")
 lg = structlog.get_logger("x", task="arm_control")
 lg.info("figures", tip_err_mm=math.nan, v=[1.0, math.inf], nested={"a": -math.inf}, obj=object())

@@ -71,7 +71,7 @@ class TestExamplePlugin:
     def test_absent_without_install(self) -> None:
         """Without the install the name is unknown, and the error lists the installed drivers."""
         from teleopd.drivers import registry
-        from teleopd.errors import ConfigError
+        from teleopd.core.errors import ConfigError
 
         with pytest.raises(ConfigError) as exc:
             registry.create("thermometer", "example-fixed-thermometer", {}, "thermometer")

@@ -15,17 +15,18 @@ import can
 import numpy as np
 import pytest
 
-from teleopd import config, wire
-from teleopd.drivers import smp_codec as smp
-from teleopd.drivers.powerball_smp import PowerballSmp, PowerballSmpConfig
-from teleopd.messages import CommandMode, JointCommand, JointState, MasterState
-from teleopd.pipeline.arm_law import ArmLaw
-from teleopd.pipeline.calibration_arc import ArcConfig, ArcRoutine, Phase
-from teleopd.pipeline.teleop_state import Inputs, State, TeleopStateMachine
+from teleopd.app import config
+from teleopd.core import wire
+from teleopd.drivers.powerball_smp import codec as smp
+from teleopd.drivers.powerball_smp.driver import PowerballSmp, PowerballSmpConfig
+from teleopd.core.messages import CommandMode, JointCommand, JointState, MasterState
+from teleopd.pipeline.control.arm_law import ArmLaw
+from teleopd.pipeline.ft.arc import ArcConfig, ArcRoutine, Phase
+from teleopd.pipeline.control.teleop_state import Inputs, State, TeleopStateMachine
 from teleopd.runtime.channels import Aged
 from teleopd.sim.devices.powerball_smp import PowerballSimulator
 from teleopd.sim.model import RigModel
-from teleopd.zenoh_config import free_loopback_port
+from teleopd.transport.zenoh_link import free_loopback_port
 
 
 def inp(deadman: bool = True, fresh: bool = True, alive: bool = True) -> Inputs:
@@ -249,7 +250,7 @@ class TestImplausibleDriveState:
 class TestShutdownDuringStartup:
     def test_sigterm_while_opening_skips_brake_release(self, tmp_path: object) -> None:
         """A stop request during start-up ends it: exit 0, the arm's brakes never released."""
-        from teleopd.daemon import serve
+        from teleopd.app.daemon import serve
 
         port = free_loopback_port()
         text = config.default_sim_text().replace(

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from teleopd.messages import Feedback
-from teleopd.wire import (
+from teleopd.core.messages import Feedback
+from teleopd.core.wire import (
     WIRE_VERSION,
     FeedbackWire,
     MasterStateWire,

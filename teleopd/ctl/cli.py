@@ -21,7 +21,7 @@ from typing import Any, NoReturn, TextIO
 import structlog
 
 from teleopd.ctl.client import AdminCallError, AdminClient, NoDaemon
-from teleopd.zenoh_config import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+from teleopd.transport.zenoh_link import DEFAULT_ENDPOINT, DEFAULT_PREFIX
 
 EXIT_OK = 0
 EXIT_ERROR = 1

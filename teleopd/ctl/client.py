@@ -17,7 +17,7 @@ from typing import Any
 import msgspec
 import zenoh
 
-from teleopd.zenoh_config import (
+from teleopd.transport.zenoh_link import (
     DEFAULT_ENDPOINT,
     DEFAULT_PREFIX,
     ZenohConfig,

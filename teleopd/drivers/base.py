@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import pydantic
 import structlog
 
-from teleopd.errors import DriverError
+from teleopd.core.errors import DriverError
 
 if TYPE_CHECKING:
     from teleopd.sim.rig import SimRig

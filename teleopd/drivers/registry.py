@@ -15,7 +15,7 @@ from typing import Any
 import pydantic
 
 from teleopd.drivers.base import Driver, DriverContext
-from teleopd.errors import ConfigError, DriverError
+from teleopd.core.errors import ConfigError, DriverError
 
 GROUP = "teleopd.drivers"
 

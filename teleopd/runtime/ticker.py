@@ -38,7 +38,7 @@ from typing import Any, Literal, Self
 
 import structlog
 
-from teleopd.errors import ConfigError
+from teleopd.core.errors import ConfigError
 from teleopd.runtime._tickstats import Tick, TickAccounting, TickerStats
 from teleopd.runtime._timerfd import TimerFd, timerfd_unavailable_reason
 

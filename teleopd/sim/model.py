@@ -27,7 +27,7 @@ import numpy as np
 import pydantic
 from numpy.typing import NDArray
 
-from teleopd.pipeline import kinematics
+from teleopd.pipeline.kinematics import powerball as kinematics
 
 G = 9.80665
 

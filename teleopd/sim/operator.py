@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import structlog
 import zenoh
 
-from teleopd.wire import (
+from teleopd.core.wire import (
     WIRE_VERSION,
     FeedbackWire,
     MasterStateWire,
@@ -34,7 +34,7 @@ from teleopd.wire import (
     decode_feedback,
     encode_master_state,
 )
-from teleopd.zenoh_config import ZenohConfig, close_session, open_session, validate_prefix
+from teleopd.transport.zenoh_link import ZenohConfig, close_session, open_session, validate_prefix
 
 log = structlog.get_logger(__name__, component="sim_operator")  # lazy proxy
 

@@ -15,7 +15,7 @@ from typing import Any, Protocol
 import pydantic
 import structlog
 
-from teleopd.errors import ConfigError
+from teleopd.core.errors import ConfigError
 from teleopd.sim.model import RigModel, RigModelConfig
 
 log = structlog.get_logger(__name__, component="sim")

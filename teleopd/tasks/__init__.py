@@ -8,7 +8,7 @@ from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from teleopd.daemon import Daemon
+    from teleopd.app.daemon import Daemon
 
 
 def build_tasks(d: Daemon) -> list[tuple[str, Callable[[], Awaitable[None]]]]:

@@ -13,18 +13,18 @@ from typing import TYPE_CHECKING
 
 import structlog
 
-from teleopd.pipeline.teleop_state import Inputs, State
-from teleopd.services import calibration
+from teleopd.pipeline.control.teleop_state import Inputs, State
+from teleopd.services.calibration import procedure as calibration
 
 if TYPE_CHECKING:
-    from teleopd.daemon import Daemon
+    from teleopd.app.daemon import Daemon
 
 log = structlog.get_logger(__name__, task="arm_control")
 
 
 def make(d: Daemon) -> Callable[[], Awaitable[None]]:
     async def run() -> None:
-        from teleopd.pipeline.arm_law import ArmLaw
+        from teleopd.pipeline.control.arm_law import ArmLaw
 
         law = ArmLaw.from_config(d.cfg, d.arm.joint_limits(), d.root.rates.arm_hz)
         d.law = law  # type: ignore[attr-defined]
@@ -35,7 +35,7 @@ def make(d: Daemon) -> Callable[[], Awaitable[None]]:
             async for tick in ticker:
                 t0 = time.perf_counter_ns()
                 for req in d.ch.requests.drain():
-                    from teleopd.services.api import apply_request
+                    from teleopd.services.admin.handlers import apply_request
 
                     apply_request(d, req)
                 state = d.arm.read_state()

@@ -10,10 +10,10 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING
 
-from teleopd.pipeline.feedback import SpringMapper
+from teleopd.pipeline.control.feedback import SpringMapper
 
 if TYPE_CHECKING:
-    from teleopd.daemon import Daemon
+    from teleopd.app.daemon import Daemon
 
 
 def make(d: Daemon) -> Callable[[], Awaitable[None]]:

@@ -13,12 +13,12 @@ from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from teleopd.daemon import Daemon
+    from teleopd.app.daemon import Daemon
 
 
 def make(d: Daemon) -> Callable[[], Awaitable[None]]:
     async def run() -> None:
-        from teleopd.pipeline.ft_stage import FtPipeline
+        from teleopd.pipeline.ft.stage import FtPipeline
 
         ft = d.ft
         assert ft is not None

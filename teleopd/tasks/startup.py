@@ -17,14 +17,14 @@ from typing import TYPE_CHECKING, Any
 import structlog
 
 if TYPE_CHECKING:
-    from teleopd.daemon import Daemon
+    from teleopd.app.daemon import Daemon
 
 log = structlog.get_logger(__name__, task="startup")
 
 
 def make(d: Daemon) -> Callable[[], Awaitable[None]]:
     async def run() -> None:
-        from teleopd.daemon import Request
+        from teleopd.app.daemon import Request
 
         want_cal = d.ft is not None and d.cfg.section("ft_pipeline").calibrate_if_missing
         if not (d.root.safety.auto_enable or want_cal):

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 import structlog
 
 if TYPE_CHECKING:
-    from teleopd.daemon import Daemon
+    from teleopd.app.daemon import Daemon
 
 log = structlog.get_logger(__name__, task="status")
 

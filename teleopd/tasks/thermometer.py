@@ -11,7 +11,7 @@ from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from teleopd.daemon import Daemon
+    from teleopd.app.daemon import Daemon
 
 
 def make(d: Daemon) -> Callable[[], Awaitable[None]]:

@@ -20,8 +20,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from teleopd.ctl import cli
-from teleopd.services.admin import AdminError, AdminService
-from teleopd.zenoh_config import ZenohConfig, close_session, free_loopback_port, open_session
+from teleopd.services.admin.transport import AdminError, AdminService
+from teleopd.transport.zenoh_link import ZenohConfig, close_session, free_loopback_port, open_session
 
 PREFIX = "teleopd/clitest"
 
@@ -84,7 +84,7 @@ def daemon(endpoint: str) -> Iterator[dict[str, Any]]:
     svc.register("disable", disable)
     svc.register("echo", lambda a: {"args": a})
     svc.register("drivers", lambda a: {"drivers": [
-        {"name": "zenoh-master", "kind": "master", "target": "teleopd.drivers.zenoh_master:"
+        {"name": "zenoh-master", "kind": "master", "target": "teleopd.drivers.zenoh_master.driver:"
          "ZenohMaster", "distribution": "teleopd"}]})
     yield state
     svc.close()

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import structlog
 
-from teleopd.drivers import ds18b20_line as line
-from teleopd.drivers.arduino_ds18b20 import ArduinoDs18b20, ArduinoDs18b20Config
+from teleopd.drivers.arduino_ds18b20 import line
+from teleopd.drivers.arduino_ds18b20.driver import ArduinoDs18b20, ArduinoDs18b20Config
 from teleopd.drivers.base import DriverContext, HealthLevel
-from teleopd.errors import DriverError
-from teleopd.messages import Temperature
+from teleopd.core.errors import DriverError
+from teleopd.core.messages import Temperature
 from teleopd.sim.devices.arduino import ArduinoSimulator
 from teleopd.sim.model import RigModel, RigModelConfig
 from teleopd.sim.rig import SimConfig, SimRig

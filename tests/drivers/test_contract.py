@@ -15,14 +15,14 @@ from typing import Any
 import pytest
 
 from teleopd.drivers import registry
-from teleopd.drivers.arm import ArmDriver
+from teleopd.drivers.contracts.arm import ArmDriver
 from teleopd.drivers.base import Driver, DriverContext, Health, Lifecycle
-from teleopd.drivers.ft import ForceTorqueDriver
-from teleopd.drivers.master import MasterLink
-from teleopd.drivers.thermometer import ThermometerDriver
-from teleopd.messages import CommandMode, Feedback, JointCommand
+from teleopd.drivers.contracts.ft import ForceTorqueDriver
+from teleopd.drivers.contracts.master import MasterLink
+from teleopd.drivers.contracts.thermometer import ThermometerDriver
+from teleopd.core.messages import CommandMode, Feedback, JointCommand
 from teleopd.sim.rig import SimConfig, SimDeviceConfig, SimRig
-from teleopd.zenoh_config import free_loopback_port
+from teleopd.transport.zenoh_link import free_loopback_port
 
 _N = iter(range(10_000))
 
@@ -136,7 +136,7 @@ class TestDriverContract:
 
     def test_lifecycle_order_enforced(self, built: tuple[str, type[Driver], dict[str, Any], SimRig]) -> None:
         """start() before configure() is refused with a DriverError, not half-done."""
-        from teleopd.errors import DriverError
+        from teleopd.core.errors import DriverError
 
         name, cls, opts, rig = built
 

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from teleopd.drivers import ds18b20_line as line
+from teleopd.drivers.arduino_ds18b20 import line
 
 
 class TestCrc8:

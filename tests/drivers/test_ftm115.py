@@ -19,11 +19,11 @@ import structlog
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from teleopd.drivers import ftm115_codec as codec
+from teleopd.drivers.ftm115 import codec
 from teleopd.drivers.base import HealthLevel, Lifecycle
-from teleopd.drivers.ftm115 import Ftm115, Ftm115Config
-from teleopd.errors import DriverError
-from teleopd.messages import FtRaw
+from teleopd.drivers.ftm115.driver import Ftm115, Ftm115Config
+from teleopd.core.errors import DriverError
+from teleopd.core.messages import FtRaw
 from teleopd.sim.devices.ftm115 import Ftm115Simulator, gauge_response
 from teleopd.sim.ft_noise import DYNAMIC_STD, STATIC_STD, FtNoise
 from teleopd.sim.model import RigModel, RigModelConfig
@@ -472,12 +472,12 @@ def warm_up_scenario(arc_points: int = 17) -> tuple[list[float], list[float], fl
     poses.  Returns (|F| with the thermal model, |F| without, warm-up in °C).  Also used by
     bench/bench_ft_devices.py.
     """
-    compensation = pytest.importorskip("teleopd.pipeline.compensation")
-    gravity_fit = pytest.importorskip("teleopd.pipeline.gravity_fit")
-    ft_calibration = pytest.importorskip("teleopd.pipeline.ft_calibration")
-    from teleopd.drivers.arduino_ds18b20 import ArduinoDs18b20, ArduinoDs18b20Config
+    compensation = pytest.importorskip("teleopd.pipeline.ft.compensation")
+    gravity_fit = pytest.importorskip("teleopd.pipeline.ft.gravity_fit")
+    ft_calibration = pytest.importorskip("teleopd.pipeline.ft.conversion")
+    from teleopd.drivers.arduino_ds18b20.driver import ArduinoDs18b20, ArduinoDs18b20Config
     from teleopd.drivers.base import DriverContext
-    from teleopd.pipeline.kinematics import fk
+    from teleopd.pipeline.kinematics.powerball import fk
 
     ch = f"test-ft-{uuid.uuid4().hex[:10]}"
     rig = SimRig(SimConfig(

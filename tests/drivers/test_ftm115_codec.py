@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from teleopd.drivers import ftm115_codec as codec
+from teleopd.drivers.ftm115 import codec
 
 int16 = st.integers(min_value=-32768, max_value=32767)
 gauges6 = st.tuples(int16, int16, int16, int16, int16, int16)

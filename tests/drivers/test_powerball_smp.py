@@ -18,12 +18,12 @@ import can
 import pytest
 from structlog.testing import capture_logs
 
-from teleopd.drivers import smp_codec as smp
+from teleopd.drivers.powerball_smp import codec as smp
 from teleopd.drivers.base import HealthLevel, Lifecycle
-from teleopd.drivers.powerball_smp import PowerballSmp, PowerballSmpConfig
-from teleopd.errors import DriverError
-from teleopd.messages import CommandMode, JointCommand
-from teleopd.pipeline.joint_control import ControlConfig, JointController
+from teleopd.drivers.powerball_smp.driver import PowerballSmp, PowerballSmpConfig
+from teleopd.core.errors import DriverError
+from teleopd.core.messages import CommandMode, JointCommand
+from teleopd.pipeline.control.joint_control import ControlConfig, JointController
 from teleopd.sim.devices.powerball_smp import PowerballSimulator
 from teleopd.sim.model import RigModel
 

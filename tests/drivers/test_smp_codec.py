@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from teleopd.drivers import smp_codec as smp
-from teleopd.drivers.smp_codec import Cmd
+from teleopd.drivers.powerball_smp import codec as smp
+from teleopd.drivers.powerball_smp.codec import Cmd
 
 int32s = st.integers(-(2**31), 2**31 - 1)
 

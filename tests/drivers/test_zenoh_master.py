@@ -12,12 +12,12 @@ import msgspec
 import pytest
 
 from teleopd.drivers.base import DriverContext, HealthLevel
-from teleopd.drivers.zenoh_master import FAULT_ABSENT, FAULT_STALE, ZenohMaster, ZenohMasterConfig
-from teleopd.errors import DriverError
-from teleopd.messages import Feedback
+from teleopd.drivers.zenoh_master.driver import FAULT_ABSENT, FAULT_STALE, ZenohMaster, ZenohMasterConfig
+from teleopd.core.errors import DriverError
+from teleopd.core.messages import Feedback
 from teleopd.sim.operator import DEMO_PERIOD_S, HOME, SimulatedOperator, demo, min_jerk
-from teleopd.wire import WIRE_VERSION, MasterStateWire, encode_master_state
-from teleopd.zenoh_config import ZenohConfig, close_session, loopback_pair, open_session
+from teleopd.core.wire import WIRE_VERSION, MasterStateWire, encode_master_state
+from teleopd.transport.zenoh_link import ZenohConfig, close_session, loopback_pair, open_session
 
 PREFIX = "teleopd/mtest"
 HEARTBEAT_S = 0.1

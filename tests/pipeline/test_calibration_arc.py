@@ -11,9 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from teleopd.messages import JointCommand, JointState
-from teleopd.pipeline.calibration_arc import ArcConfig, ArcRoutine, BiasHold, Phase
-from teleopd.pipeline.joint_control import ControlConfig, JointController
+from teleopd.core.messages import JointCommand, JointState
+from teleopd.pipeline.ft.arc import ArcConfig, ArcRoutine, BiasHold, Phase
+from teleopd.pipeline.control.joint_control import ControlConfig, JointController
 from teleopd.sim.devices.powerball_smp import SteppedArm
 
 from .test_joint_control import Q_MAX, Q_MIN, LoopResult, _assert_safe

@@ -14,9 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from teleopd.pipeline.compensation import Compensation, CompensationConfig
-from teleopd.pipeline.ft_calibration import SENSOR_TO_FLANGE_RAD, rotate_wrenches_z
-from teleopd.pipeline.gravity_fit import (
+from teleopd.pipeline.ft.compensation import Compensation, CompensationConfig
+from teleopd.pipeline.ft.conversion import SENSOR_TO_FLANGE_RAD, rotate_wrenches_z
+from teleopd.pipeline.ft.gravity_fit import (
     FtCalibration,
     SinusoidFit,
     ThermalAxis,

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from teleopd.config import FeedbackConfig
-from teleopd.messages import Frame, MasterState, Wrench
-from teleopd.pipeline.feedback import SpringMapper
+from teleopd.app.config import FeedbackConfig
+from teleopd.core.messages import Frame, MasterState, Wrench
+from teleopd.pipeline.control.feedback import SpringMapper
 
 
 def wrench(fx: float = 0.0, fz: float = 0.0) -> Wrench:

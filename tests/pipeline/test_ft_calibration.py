@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from teleopd.pipeline.ft_calibration import (
+from teleopd.pipeline.ft.conversion import (
     SENSOR_TO_FLANGE_RAD,
     FtConversion,
     FtConversionConfig,

@@ -8,11 +8,11 @@ import time
 
 import numpy as np
 
-from teleopd.messages import Frame, FtRaw, JointState, Temperature
-from teleopd.pipeline.ft_calibration import FtConversionConfig
-from teleopd.pipeline.ft_stage import FtPipeline, FtPipelineConfig
-from teleopd.pipeline.gravity_fit import FtCalibration, ThermalAxis, ThermalModel, fit_arc
-from teleopd.pipeline.kinematics import PowerballKinematics
+from teleopd.core.messages import Frame, FtRaw, JointState, Temperature
+from teleopd.pipeline.ft.conversion import FtConversionConfig
+from teleopd.pipeline.ft.stage import FtPipeline, FtPipelineConfig
+from teleopd.pipeline.ft.gravity_fit import FtCalibration, ThermalAxis, ThermalModel, fit_arc
+from teleopd.pipeline.kinematics.powerball import PowerballKinematics
 
 N_PER_COUNT = 1e-3  # 1 mN / 1 mN·m per gauge count, identity matrix
 KIN = PowerballKinematics()

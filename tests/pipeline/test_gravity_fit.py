@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teleopd.pipeline.gravity_fit import (
+from teleopd.pipeline.ft.gravity_fit import (
     CalibrationFileError,
     FtCalibration,
     arc_position_means,

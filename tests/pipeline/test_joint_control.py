@@ -15,8 +15,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from teleopd.messages import CommandMode, JointCommand, JointState
-from teleopd.pipeline.joint_control import ControlConfig, JointController, ThesisLaw
+from teleopd.core.messages import CommandMode, JointCommand, JointState
+from teleopd.pipeline.control.joint_control import ControlConfig, JointController, ThesisLaw
 from teleopd.sim.devices.powerball_smp import SteppedArm
 
 Q_MIN = (-2.967, -2.967, -2.705, -2.967, -2.967, -2.967)   # = the simulator's soft limits

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from teleopd.pipeline.kalman import (
+from teleopd.pipeline.ft.kalman import (
     AdaptiveKalman,
     KalmanConfig,
     ThesisKalman,

@@ -1,5 +1,5 @@
 """
-Tests for teleopd.pipeline.kinematics (FK, Jacobian, IK and its branch/continuity policy).
+Tests for teleopd.pipeline.kinematics.powerball (FK, Jacobian, IK and its branch/continuity policy).
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from teleopd.pipeline import kinematics as kin
-from teleopd.pipeline.ik import Branch, IkStatus, rotation_angle
-from teleopd.pipeline.kinematics import (
+from teleopd.pipeline.kinematics import powerball as kin
+from teleopd.pipeline.kinematics.ik import Branch, IkStatus, rotation_angle
+from teleopd.pipeline.kinematics.powerball import (
     DH_THESIS,
     DhRow,
     KinematicsConfig,

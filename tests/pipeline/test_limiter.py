@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from teleopd.pipeline.limiter import JointLimits, Limiter
+from teleopd.pipeline.control.limiter import JointLimits, Limiter
 
 VMAX = (0.45, 0.5, 0.5, 0.6, 0.8, 1.0)
 LIM = JointLimits((-2.9,) * 6, (2.9,) * 6, VMAX, (4.0,) * 6, (200.0,) * 6)

@@ -1,5 +1,5 @@
 """
-Tests for teleopd.pipeline.mapping (joint map, Cartesian map, clutch) and mapping -> IK.
+Tests for teleopd.pipeline.control.mapping (joint map, Cartesian map, clutch) and mapping -> IK.
 """
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from teleopd.pipeline.ik import IkStatus
-from teleopd.pipeline.kinematics import PowerballKinematics
-from teleopd.pipeline.mapping import (
+from teleopd.pipeline.kinematics.ik import IkStatus
+from teleopd.pipeline.kinematics.powerball import PowerballKinematics
+from teleopd.pipeline.control.mapping import (
     CartesianMapConfig,
     JointMapConfig,
     MappingConfig,

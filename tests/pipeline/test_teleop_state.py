@@ -5,7 +5,7 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from teleopd.pipeline.teleop_state import Inputs, State, TeleopStateMachine
+from teleopd.pipeline.control.teleop_state import Inputs, State, TeleopStateMachine
 
 
 def inp(deadman: bool = True, fresh: bool = True, alive: bool = True, arm: bool = True,

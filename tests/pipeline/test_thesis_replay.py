@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teleopd.pipeline.joint_control import ControlConfig, JointController, ThesisLaw
+from teleopd.pipeline.control.joint_control import ControlConfig, JointController, ThesisLaw
 
 try:  # the shared helper (tests/thesis_data.py); fall back to its resolution rule
     from tests.thesis_data import data_dir

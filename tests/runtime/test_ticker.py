@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from structlog.testing import capture_logs
 
 import teleopd.runtime.ticker as ticker_mod
-from teleopd.errors import ConfigError
+from teleopd.core.errors import ConfigError
 from teleopd.runtime._tickstats import _Ring, percentiles_us
 from teleopd.runtime._timerfd import timerfd_unavailable_reason
 from teleopd.runtime.ticker import Tick, Ticker, TickerStats

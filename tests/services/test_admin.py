@@ -13,8 +13,8 @@ import pytest
 import zenoh
 
 from teleopd.ctl.client import AdminCallError, AdminClient, NoDaemon
-from teleopd.services.admin import AdminError, AdminService, StreamPublisher
-from teleopd.zenoh_config import close_session, loopback_pair, open_session
+from teleopd.services.admin.transport import AdminError, AdminService, StreamPublisher
+from teleopd.transport.zenoh_link import close_session, loopback_pair, open_session
 
 PREFIX = "teleopd/test"
 

@@ -14,8 +14,8 @@ from typing import ClassVar
 import pydantic
 
 from teleopd.drivers.base import DriverConfig, Health
-from teleopd.drivers.thermometer import ThermometerDriver
-from teleopd.messages import Temperature
+from teleopd.drivers.contracts.thermometer import ThermometerDriver
+from teleopd.core.messages import Temperature
 
 
 class FixedThermometerConfig(DriverConfig):

@@ -22,7 +22,7 @@ from typing import Any
 import pydantic
 import structlog
 
-from teleopd.drivers import ds18b20_line as line
+from teleopd.drivers.arduino_ds18b20 import line
 from teleopd.sim.model import RigModel
 
 log = structlog.get_logger(__name__).bind(component="sim", device="arduino-ds18b20")

@@ -27,7 +27,7 @@ import pydantic
 import structlog
 from numpy.typing import NDArray
 
-from teleopd.drivers import ftm115_codec as codec
+from teleopd.drivers.ftm115 import codec
 from teleopd.sim.ft_noise import (
     DYNAMIC_STD,
     STATIC_STD,

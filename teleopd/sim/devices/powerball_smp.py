@@ -34,8 +34,8 @@ import can
 import pydantic
 import structlog
 
-from teleopd.drivers import smp_codec as smp
-from teleopd.drivers.smp_codec import Cmd, StateBit
+from teleopd.drivers.powerball_smp import codec as smp
+from teleopd.drivers.powerball_smp.codec import Cmd, StateBit
 from teleopd.sim.model import RigModel
 
 log = structlog.get_logger(__name__).bind(component="sim", device="powerball-smp")

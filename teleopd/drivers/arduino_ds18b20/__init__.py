@@ -1,0 +1,1 @@
+"""drivers.arduino_ds18b20."""

@@ -1,0 +1,161 @@
+"""
+The arm law of one control tick: telemapping -> IK -> joint controller (PD + ruckig limiter).
+
+The one place where master data become joint commands; every limit is enforced downstream in
+``JointController`` (the single limiter of the command path).  IK is seeded with its previous
+solution so the stream stays on one branch; a branch change arrives at the controller as a
+jumping target, which it rate-limits.  Calibration routines (the F/T arc) supply joint targets
+through the same controller.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+from teleopd.core.messages import JointCommand, JointState, MasterState
+from teleopd.pipeline.ft.arc import ArcRoutine, BiasHold
+from teleopd.pipeline.kinematics.ik import IkStatus
+from teleopd.pipeline.control.joint_control import ControlConfig, ControlStep, JointController
+from teleopd.pipeline.kinematics.powerball import KinematicsConfig, PowerballKinematics
+from teleopd.pipeline.control.mapping import MasterSample, MappingConfig, Telemapper
+from teleopd.runtime.channels import Aged
+
+if TYPE_CHECKING:
+    from teleopd.app.config import Config
+
+
+def master_sample(m: MasterState) -> MasterSample:
+    return MasterSample(q=m.joints, position=m.position, quaternion=m.orientation)
+
+
+class ArmLaw:
+    def __init__(self, kin: PowerballKinematics, mapper: Telemapper,
+                 controller: JointController) -> None:
+        self.kin = kin
+        self.mapper = mapper
+        self.controller = controller
+        self.routine: ArcRoutine | BiasHold | None = None
+        self._seed: tuple[float, ...] | None = None
+        self._last: ControlStep | None = None
+        self._last_q: tuple[float, ...] | None = None
+        self._last_target: tuple[float, ...] | None = None
+        self.ik_status: dict[str, int] = {s.name: 0 for s in IkStatus}
+        self._sq_err = 0.0
+        self._n_err = 0
+        self.disengage_request: str | None = None
+
+    @classmethod
+    def from_config(cls, cfg: Config, drive_limits: Any, rate_hz: float) -> ArmLaw:
+        kcfg: KinematicsConfig = cfg.section("kinematics")
+        kin = PowerballKinematics(kcfg)
+        q_min, q_max = list(kin.q_min), list(kin.q_max)
+        if drive_limits is not None:   # the tighter of config and what the drives report
+            d_min, d_max = drive_limits[0], drive_limits[1]
+            q_min = [max(a, b) for a, b in zip(q_min, d_min, strict=True)]
+            q_max = [min(a, b) for a, b in zip(q_max, d_max, strict=True)]
+        ccfg: ControlConfig = cfg.section("control")
+        update: dict[str, Any] = {}
+        if abs(ccfg.rate_hz - rate_hz) > 1e-9:
+            update["rate_hz"] = rate_hz
+        if drive_limits is not None:   # never command more than a node says it can take
+            update["max_velocity"] = tuple(min(a, b) for a, b in zip(
+                ccfg.max_velocity, drive_limits[2], strict=True))
+            update["max_acceleration"] = tuple(min(a, b) for a, b in zip(
+                ccfg.max_acceleration, drive_limits[3], strict=True))
+        if update:
+            ccfg = ccfg.model_copy(update=update)
+        mcfg: MappingConfig = cfg.section("mapping")
+        return cls(kin, Telemapper(mcfg, q_min, q_max), JointController(ccfg, q_min, q_max))
+
+    # -- clutch ----------------------------------------------------------------------------------
+    def engage(self, master: MasterState, state: JointState) -> bool:
+        q = state.position
+        current = q if self.mapper.config.mode == "joint" else self.kin.fk(q)
+        if not self.mapper.engage(master_sample(master), current):
+            return False
+        self._seed = q
+        self.controller.resume()
+        return True
+
+    def start_routine(self, routine: ArcRoutine | BiasHold) -> None:
+        self.mapper.disengage()
+        self.routine = routine
+        self.controller.resume()
+
+    # -- per tick --------------------------------------------------------------------------------
+    def step(self, t_ns: int, master: Aged[MasterState] | None, joints: Aged[JointState] | None,
+             moving_allowed: bool) -> JointCommand:
+        target: tuple[float, ...] | None = None
+        age = 0.0
+        state = joints.value if joints is not None else None
+        if self.routine is not None and self.routine.active:
+            if moving_allowed and state is not None:
+                target = self.routine.target(t_ns * 1e-9, state.position)
+            else:
+                self.routine.abort("stopped by the state machine")
+        elif moving_allowed and master is not None and state is not None:
+            st = self.mapper(master_sample(master.value))
+            age = master.age_s
+            if st is not None and st.q is not None:
+                target = st.q
+            elif st is not None and st.pose is not None:
+                r = self.kin.ik(st.pose, self._seed if self._seed is not None else state.position)
+                self.ik_status[r.status.name] += 1
+                if r.status is IkStatus.BRANCH_CHANGE:
+                    # A jump to another arm configuration is never taken while engaged: hold the
+                    # last good target and ask the state machine to disengage; re-engaging
+                    # captures a new clutch offset, so the operator continues without a jump.
+                    target = self._seed
+                    self.disengage_request = (f"IK branch change refused ({r.step_rad:.2f} rad "
+                                              "step): release and press the deadman")
+                elif r.status is not IkStatus.INVALID_INPUT:
+                    target = r.q
+                    self._seed = r.q
+        if not moving_allowed:
+            if not self.controller.holding:
+                self.controller.hold("not_engaged")
+            if self.mapper.engaged:
+                self.mapper.disengage()
+        out = self.controller.step(t_ns, target, age, state)
+        self._last = out
+        if state is not None:
+            self._last_q = state.position
+        self._last_target = target
+        if not out.holding and target is not None:
+            e = max(abs(x) for x in out.error)
+            self._sq_err += e * e
+            self._n_err += 1
+        return out.command
+
+    def sent(self, cmd: JointCommand) -> None:
+        self.controller.sent(cmd)
+
+    def diagnostics(self) -> dict[str, Any]:
+        """Figures for the status line and ``teleopctl status`` (called at ~1 Hz, not per tick)."""
+        out: dict[str, Any] = {}
+        s = self._last
+        if s is not None:
+            out["tracking_error_rad"] = max(abs(x) for x in s.error) if s.error else 0.0
+            out["holding"] = s.holding
+            out["hold_reason"] = s.hold_reason
+            out["at_velocity_limit"] = sum(s.at_velocity_limit)
+            out["at_position_limit"] = sum(s.at_position_limit)
+            out["command_rad_s"] = [round(v, 4) for v in s.command.velocity]
+        if self._n_err:
+            out["tracking_error_rms_rad"] = math.sqrt(self._sq_err / self._n_err)
+            self._sq_err, self._n_err = 0.0, 0
+        if self._last_q is not None:
+            out["q_rad"] = [round(v, 4) for v in self._last_q]
+            if self._last_target is not None:
+                p = self.kin.fk(self._last_q)[:3, 3]
+                t = self.kin.fk(self._last_target)[:3, 3]
+                out["tip_error_m"] = float(math.dist(p, t))
+                out["target_rad"] = [round(v, 4) for v in self._last_target]
+            out["tip_m"] = [round(float(v), 4) for v in self.kin.fk(self._last_q)[:3, 3]]
+        if self.routine is not None:
+            out["calibration"] = {"phase": self.routine.phase.value,
+                                  "progress": round(self.routine.progress, 3)}
+        out["ik_status"] = {k: v for k, v in self.ik_status.items() if v}
+        out["controller"] = dict(self.controller.counters)
+        return out
