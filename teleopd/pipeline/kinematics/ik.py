@@ -11,16 +11,85 @@ from __future__ import annotations
 
 import enum
 import math
+import numbers
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
+
+from teleopd.core.messages import vec6
 
 TAU = 2.0 * math.pi
 _EPS_AXIS = 1e-9  # |cos| or |sin| of a DH twist below this counts as exactly 0 (structure test)
 _EPS_SING = 1e-9  # wrist: |sin q5| below this; shoulder: wrist centre this close to axis 1 (m)
 _BOX_SHRINK = 1.0 - 1e-9  # continuity box a hair inside ±box, so (q0 - box) rounding never exceeds box
+SEED_MAX_RAD = 1e3  # a seed joint beyond ±this (or non-finite) is no seed: the solve is cold
+_FAR_COST = 100.0  # nearest() cost above this (rad) can only come from an absurd seed: check it
+_FREE_MARGIN = 1e-7  # a free singular angle is chosen this far inside the limits (rad)
+_SCAN = 64  # shoulder singularity: joint-1 samples across its range
+_BISECT = 24  # ... then bisection towards the seed (64 samples of 330°, 24 halvings: < 1e-8 rad)
+_F64 = np.dtype(np.float64)
+
+
+def usable_seed(seed: object) -> tuple[float, float, float, float, float, float] | None:
+    """
+    ``seed`` as six floats when it can seed a solve, else None (solve cold); never raises.
+
+    Usable: a 1-D sequence (or array) of six real numbers, each finite and within
+    ±:data:`SEED_MAX_RAD`. NaN, ±inf, absurd magnitudes, strings, complex numbers and wrong
+    lengths are not.
+    """
+    vals: Sequence[Any]
+    if isinstance(seed, (tuple, list)):
+        vals = seed
+    elif isinstance(seed, np.ndarray):
+        if seed.ndim != 1:
+            return None
+        vals = seed.tolist()
+    elif isinstance(seed, Sequence) and not isinstance(seed, (str, bytes, bytearray)):
+        vals = seed
+    else:
+        return None
+    if len(vals) != 6:
+        return None
+    try:
+        q0, q1, q2, q3, q4, q5 = vals
+        m = SEED_MAX_RAD
+        # comparisons: False for NaN, TypeError for str/complex/None
+        if not (-m <= q0 <= m and -m <= q1 <= m and -m <= q2 <= m and -m <= q3 <= m
+                and -m <= q4 <= m and -m <= q5 <= m):
+            return None
+        return (float(q0), float(q1), float(q2), float(q3), float(q4), float(q5))
+    except (TypeError, ValueError, OverflowError):
+        return None
+
+
+def as_pose(target: object) -> tuple[NDArray[np.float64], list[float]] | None:
+    """
+    ``target`` as (4x4 float array, its 16 entries row-major) when it is a finite real 4x4 matrix,
+    else None (the caller answers INVALID_INPUT); never raises.
+
+    Accepted: float, integer and bool arrays or nested sequences, and object arrays of real
+    numbers. Rejected: other shapes, ragged nesting, complex or string entries, NaN, ±inf, and
+    entries so large that their sum overflows. Rigidity is not checked.
+    """
+    arr: NDArray[np.float64]
+    if isinstance(target, np.ndarray) and target.shape == (4, 4) and target.dtype is _F64:
+        arr = target  # the hot path (identity test: other float64 dtypes take the path below)
+    else:
+        try:
+            raw = np.asarray(target)
+            if raw.shape != (4, 4) or raw.dtype.kind not in "fiubO":
+                return None
+            if raw.dtype.kind == "O" and not all(isinstance(v, numbers.Real) for v in raw.flat):
+                return None  # astype() would parse "1.0" and drop imaginary parts
+            arr = raw.astype(np.float64)
+        except (TypeError, ValueError, OverflowError):
+            return None
+    x: list[float] = arr.ravel().tolist()
+    # a sum of finite floats is finite; NaN/inf (and absurd 1e308 values) poison it
+    return (arr, x) if math.isfinite(sum(x)) else None
 
 
 class IkStatus(enum.Enum):
@@ -139,6 +208,7 @@ class AnalyticIk:
         self._lo = tuple(float(v) for v in q_min)
         self._hi = tuple(float(v) for v in q_max)
         self._wide = tuple(h - lo >= TAU for lo, h in zip(self._lo, self._hi, strict=True))
+        self._mid = tuple(0.5 * (lo + h) for lo, h in zip(self._lo, self._hi, strict=True))
         self._up = up
 
     @staticmethod
@@ -170,7 +240,9 @@ class AnalyticIk:
         if not self._wide[i]:
             q = lo + (q - lo) % TAU
             return q if q <= self._hi[i] else None
-        q -= TAU * round((q - seed) / TAU)
+        turns = (q - seed) / TAU
+        if -1e15 < turns < 1e15:  # an absurd seed (inf, NaN, 1e300) picks no alias
+            q -= TAU * round(turns)
         if q < lo:
             q += TAU
         elif q > self._hi[i]:
@@ -180,10 +252,12 @@ class AnalyticIk:
     # -- the two halves -------------------------------------------------------------------------
 
     def _arm(
-        self, wx: float, wy: float, wz: float, seed: Sequence[float], clamp: bool
+        self, wx: float, wy: float, wz: float, seed0: float, clamp: bool
     ) -> tuple[list[tuple[float, float, float, int, float, float, float]], bool]:
         """
         Wrist centre -> up to 4 (θ1, θ2, θ3, branch bits, elbow-down, cos θ1, sin θ1) in DH angles.
+
+        On the joint-1 axis θ1 is free: it is set to ``seed0`` (joint value) and θ1 + π.
 
         Elbow-down without trigonometry: the elbow sits on the side of the shoulder-wrist line
         given by sign(β), and the in-plane "up" direction decides which side is below.
@@ -192,7 +266,9 @@ class AnalyticIk:
         k = self._k
         rho2 = wx * wx + wy * wy
         if abs(k) < 1e-12 and rho2 < _EPS_SING * _EPS_SING:
-            t1s = seed[0] + self._off[0]  # on the joint-1 axis: keep joint 1 where it is
+            # on the joint-1 axis: keep joint 1 where it is (nearest() widens the search if that
+            # breaks a limit); an absurd seed must not reach cos()
+            t1s = (seed0 if -SEED_MAX_RAD <= seed0 <= SEED_MAX_RAD else self._mid[0]) + self._off[0]
             shoulders: tuple[tuple[float, float, int], ...] = ((t1s, 0.0, 0), (t1s + math.pi, 0.0, 4))
         else:
             r2 = rho2 - k * k
@@ -213,7 +289,10 @@ class AnalyticIk:
         for t1, r, bits in shoulders:
             px = r - self._a1
             cb = (px * px + py * py - a2 * a2 - l3 * l3) / (2.0 * a2 * l3)
-            if cb > 1.0 or cb < -1.0:
+            # within 1e-14 of ±1 the elbow is straight/folded: acos would turn the ~1e-15 rounding
+            # of cb into a ~5e-8 rad bend (the elbow angle is that ill-conditioned there; snapping
+            # moves the wrist centre < 2e-15 m), and that bend hides an exact wrist singularity
+            if cb > 0.99999999999999 or cb < -0.99999999999999:
                 # rounding at a straight/folded elbow is not "unreachable": ~1e-11 m of reach
                 if abs(cb) > 1.0 + 1e-10:
                     if not clamp:
@@ -235,9 +314,10 @@ class AnalyticIk:
 
     def _wrist(
         self, rw: Sequence[float], c1: float, s1: float, t23: float, seed4: float
-    ) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float], float, bool]:
         """
-        Wrist rotation -> the two (θ4, θ5, θ6), and the orientation error of the first.
+        Wrist rotation -> the two (θ4, θ5, θ6), the orientation error of the first, and whether
+        the wrist is singular (sin θ5 = 0: only θ4 ± θ6 is determined, θ4 is set to ``seed4``).
 
         M = R03ᵀ·R_W = Rz(θ4)Rx(α4)Rz(θ5)Rx(α5)Rz(θ6); columns 1 and 3 of M are enough.
         """
@@ -259,7 +339,10 @@ class AnalyticIk:
         c5 = -s4 * s5 * m33
         t5 = math.atan2(h, c5)
         singular = h < _EPS_SING
-        t4 = seed4 if singular else math.atan2(s5 * m23, s5 * m13)
+        if singular:
+            t4 = seed4 if -SEED_MAX_RAD <= seed4 <= SEED_MAX_RAD else 0.0  # cos(inf) raises
+        else:
+            t4 = math.atan2(s5 * m23, s5 * m13)
         # θ6 from column 1 through Rz(-θ4), Rx(-α4), Rz(-θ5), Rx(-α5): (cos θ6, sin θ6, 0)
         c4, s4_ = math.cos(t4), math.sin(t4)
         x, y, z = v1 * c4 + v2 * s4_, -v1 * s4_ + v2 * c4, v3
@@ -279,8 +362,146 @@ class AnalyticIk:
             y, z = s4 * z, -s4 * y
             x, y = x * c5_ - y * s5_, x * s5_ + y * c5_
             y = s5 * z
-            return (t4, t5, t6), (t4, -t5, math.atan2(y, x)), res
-        return (t4, t5, t6), (t4 + math.pi, -t5, t6 + math.pi), res
+            return (t4, t5, t6), (t4, -t5, math.atan2(y, x)), res, True
+        return (t4, t5, t6), (t4 + math.pi, -t5, t6 + math.pi), res, False
+
+    def _free_wrist(
+        self, rw: Sequence[float], c1: float, s1: float, t23: float, first: bool,
+        sol: tuple[float, float, float], seed: Sequence[float],
+    ) -> tuple[float, float, float, float] | None:
+        """
+        Singular wrist whose θ4 = seed breaks a limit: the in-limit (q4, q5, q6, residual).
+
+        At sin θ5 = 0 only θ6 - σ·θ4 is fixed (σ = ±1 from the twists and the sign of cos θ5), so
+        q6 = q6₀ + σ(q4 - q4₀) mod 2π: the q4 within limits whose q6 is also within limits lies in
+        a row of intervals 2π apart. q4 is the point of those nearest the seed's q4, then θ6 and
+        the residual are recomputed for it. None when no q4 works (or q5 itself breaks a limit).
+        """
+        lo, hi, off = self._lo, self._hi, self._off
+        m = _FREE_MARGIN
+        a, b = lo[3] + m, hi[3] - m
+        lo6, hi6 = lo[5] + m, hi[5] - m
+        if a > b or lo6 > hi6:
+            return None
+        t4, t5, t6 = sol
+        sigma = self._s4 * self._s5 * (1.0 if math.cos(t5) > 0.0 else -1.0)
+        q40, q60 = t4 - off[3], t6 - off[5]
+        s = seed[3]
+        tc = a if not s > a else (b if not s < b else s)  # the seed clipped into range (NaN -> a)
+        if hi6 - lo6 >= TAU:
+            q4 = tc
+        else:
+            # q4 ∈ [u, v] + 2πk puts q6 within [lo6, hi6] + 2π·(...)
+            u = lo6 - q60 + q40 if sigma > 0.0 else q60 + q40 - hi6
+            v = u + (hi6 - lo6)
+            k0 = math.floor((tc - u) / TAU)
+            best: float | None = None
+            for k in range(k0 - 1, k0 + 3):
+                lo_k, hi_k = max(a, u + TAU * k), min(b, v + TAU * k)
+                if lo_k <= hi_k:
+                    c = min(max(tc, lo_k), hi_k)
+                    if best is None or abs(c - tc) < abs(best - tc):
+                        best = c
+            if best is None:
+                return None
+            q4 = best
+        wa, wb, res, _ = self._wrist(rw, c1, s1, t23, q4 + off[3])
+        t4n, t5n, t6n = wa if first else wb
+        w4, w5, w6 = self._wrap(3, t4n, seed[3]), self._wrap(4, t5n, seed[4]), self._wrap(5, t6n, seed[5])
+        if w4 is None or w5 is None or w6 is None:
+            return None
+        return w4, w5, w6, res
+
+    def _on_axis(self, w: Sequence[float]) -> bool:
+        """
+        The wrist centre is on the joint-1 axis: θ1 is free (the test :meth:`_arm` makes).
+        """
+        return abs(self._k) < 1e-12 and w[9] * w[9] + w[10] * w[10] < _EPS_SING * _EPS_SING
+
+    def _collect(
+        self, w: Sequence[float], arms: Sequence[tuple[float, float, float, int, float, float, float]],
+        seed: Sequence[float], ignore_limits: bool,
+    ) -> list[_Cand]:
+        """
+        Every solution of the given arm solutions (cost: L2 distance to the seed), unsorted.
+
+        Within limits a singular wrist's θ4 is moved off the seed when that keeps q4 and q6 in.
+        """
+        out: list[_Cand] = []
+        off = self._off
+        for t1, t2, t3, bits, _, c1, sn1 in arms:
+            t23 = t2 + self._c2 * t3
+            wa, wb, res, sing = self._wrist(w, c1, sn1, t23, seed[3] + off[3])
+            for sol in (wa, wb):
+                th = (t1, t2, t3, *sol)
+                qs: list[float | None]
+                if ignore_limits:
+                    qs = [_near(t - off[i], seed[i]) for i, t in enumerate(th)]
+                else:
+                    qs = [self._wrap(i, t, seed[i]) for i, t in enumerate(th)]
+                rs = res
+                if any(v is None for v in qs):
+                    if ignore_limits or not sing or any(v is None for v in qs[:3]):
+                        continue
+                    fix = self._free_wrist(w, c1, sn1, t23, sol is wa, sol, seed)
+                    if fix is None:
+                        continue
+                    qs[3], qs[4], qs[5], rs = fix
+                q0, q1, q2, q3, q4, q5 = (float(v) for v in qs if v is not None)
+                q = (q0, q1, q2, q3, q4, q5)
+                cost = math.sqrt(math.fsum((a - b) * (a - b) for a, b in zip(q, seed, strict=True)))
+                flags = bits | (1 if sol[1] < 0.0 else 0)
+                out.append(_Cand(q, flags, cost, False, self._wrist_error(w, q), rs))
+        return out
+
+    def _shoulder_free(self, w: Sequence[float], seed: Sequence[float], clamp: bool) -> list[_Cand]:
+        """
+        Wrist centre on the joint-1 axis and θ1 = seed breaks a limit: the solutions at the
+        joint-1 value nearest the seed that has any (all their branches), or none.
+
+        θ1 moves the whole wrist orientation (R03 turns with it), so the in-limit set of θ1 is
+        found by sampling joint 1 across its range (nearest the seed first), then bisecting
+        between the first in-limit sample and its out-of-limit neighbour towards the seed.
+        """
+        lo, hi = self._lo[0] + _FREE_MARGIN, self._hi[0] - _FREE_MARGIN
+        if lo > hi:
+            return []
+        s = seed[0]
+        sc = lo if not s > lo else (hi if not s < hi else s)
+        if hi - lo > TAU:  # one turn around the seed covers every θ1
+            lo = max(lo, min(sc - math.pi, hi - TAU))
+            hi = lo + TAU
+        wx, wy, wz = w[9], w[10], w[11]
+
+        def at(q1: float) -> list[_Cand]:
+            arms, _ = self._arm(wx, wy, wz, q1, clamp)
+            # θ1 + π (the second "shoulder") is sampled as a joint-1 value of its own
+            return self._collect(w, [x for x in arms if not x[3] & Branch.SHOULDER_BACK], seed, False)
+
+        h = (hi - lo) / (_SCAN - 1)
+        grid = sorted((lo + h * i for i in range(_SCAN)), key=lambda v: abs(v - sc))
+        found: list[_Cand] = []
+        q_in = sc
+        for q1 in grid:
+            found = at(q1)
+            if found:
+                q_in = q1
+                break
+        if not found:
+            return []
+        q_out = sc if abs(q_in - sc) <= h else q_in - math.copysign(h, q_in - sc)
+        if q_out != q_in:
+            nearer = at(q_out)
+            if nearer:
+                return nearer
+            for _ in range(_BISECT):
+                mid = 0.5 * (q_in + q_out)
+                cands = at(mid)
+                if cands:
+                    q_in, found = mid, cands
+                else:
+                    q_out = mid
+        return found
 
     # -- public ---------------------------------------------------------------------------------
 
@@ -298,11 +519,16 @@ class AnalyticIk:
         Branch and bound: arm solutions are ranked by their 3-joint distance, a lower bound of the
         6-joint one, so the wrist is usually decomposed once.
 
+        At a singularity the free angle (θ4 at q5 = 0, θ1 with the wrist centre on axis 1) stays
+        at the seed unless that breaks a limit; then it is the value nearest the seed that keeps
+        every joint within limits. An absurd seed (non-finite, beyond ±:data:`SEED_MAX_RAD`) is
+        replaced by the middle of the ranges. Neither costs anything on the regular path.
+
         Returns:
             (best or None, clamped: target outside the workspace, any_out_of_limits: a solution
             exists but violates a joint limit).
         """
-        arms, clamped = self._arm(w[9], w[10], w[11], seed, clamp)
+        arms, clamped = self._arm(w[9], w[10], w[11], seed[0], clamp)
         s0, s1_, s2, s3, s4, s5 = seed
         o0, o1, o2, o3, o4, o5 = self._off
         lo, hi = self._lo, self._hi
@@ -323,7 +549,8 @@ class AnalyticIk:
                     out_of_limits = True
                     continue
                 q1, q2, q3 = w1, w2, w3
-            d = (q1 - s0) ** 2 + (q2 - s1_) ** 2 + (q3 - s2) ** 2
+            e1, e2, e3 = q1 - s0, q2 - s1_, q3 - s2
+            d = e1 * e1 + e2 * e2 + e3 * e3  # not **: 1e155 ** 2 raises OverflowError
             dist = math.sqrt(d)
             pen = (min(bias, dist) if stay else bias) * down
             ranked.append((dist + pen, d, q1, q2, q3, c1, sn1, bits, t2 + self._c2 * t3))
@@ -337,33 +564,64 @@ class AnalyticIk:
             if lb >= best_cost:
                 break
             down_bias = lb - math.sqrt(d)
-            wa, wb, res = self._wrist(w, c1, sn1, t23, s3 + o3)
+            wa, wb, res, sing = self._wrist(w, c1, sn1, t23, s3 + o3)
             for sol in (wa, wb):
+                rs = res
                 if fast:
                     q4 = lo[3] + (sol[0] - o3 - lo[3]) % TAU
                     q5 = lo[4] + (sol[1] - o4 - lo[4]) % TAU
                     q6 = lo[5] + (sol[2] - o5 - lo[5]) % TAU
-                    if q4 > hi[3] or q5 > hi[4] or q6 > hi[5]:
-                        out_of_limits = True
-                        continue
+                    bad = q4 > hi[3] or q5 > hi[4] or q6 > hi[5]
                 else:
                     w4 = self._wrap(3, sol[0], s3)
                     w5 = self._wrap(4, sol[1], s4)
                     w6 = self._wrap(5, sol[2], s5)
-                    if w4 is None or w5 is None or w6 is None:
+                    bad = w4 is None or w5 is None or w6 is None
+                    if w4 is not None and w5 is not None and w6 is not None:
+                        q4, q5, q6 = w4, w5, w6
+                if bad:
+                    # singular wrist: θ4 = seed broke a limit, another θ4 may not
+                    fix = self._free_wrist(w, c1, sn1, t23, sol is wa, sol, seed) if sing else None
+                    if fix is None:
                         out_of_limits = True
                         continue
-                    q4, q5, q6 = w4, w5, w6
-                cost = math.sqrt(d + (q4 - s3) ** 2 + (q5 - s4) ** 2 + (q6 - s5) ** 2) + down_bias
+                    q4, q5, q6, rs = fix
+                e4, e5, e6 = q4 - s3, q5 - s4, q6 - s5
+                cost = math.sqrt(d + e4 * e4 + e5 * e5 + e6 * e6) + down_bias
                 if cost < best_cost:
                     best_cost = cost
                     best = (q1, q2, q3, q4, q5, q6)
                     best_bits = bits | (1 if sol[1] < 0.0 else 0)
-                    best_res = res
-        if best is None:
-            return None, clamped, out_of_limits
-        cand = _Cand(best, best_bits, best_cost, clamped, self._wrist_error(w, best), best_res)  # type: ignore[arg-type]
+                    best_res = rs
+        if best is None or not best_cost < _FAR_COST:  # rare: nothing found, or an absurd seed
+            if seed is not self._mid and not _seed_fits(seed):
+                return self.nearest(w, self._mid, bias, clamp, stay)
+            if best is None:
+                free = self._nearest_shoulder_free(w, seed, bias, clamp, stay)
+                if free is None:
+                    return None, clamped, out_of_limits
+                return free._replace(clamped=clamped), clamped, out_of_limits
+        q_best = vec6(best)
+        cand = _Cand(q_best, best_bits, best_cost, clamped, self._wrist_error(w, q_best), best_res)
         return cand, clamped, out_of_limits
+
+    def _nearest_shoulder_free(
+        self, w: Sequence[float], seed: Sequence[float], bias: float, clamp: bool, stay: bool
+    ) -> _Cand | None:
+        """
+        :meth:`nearest` when no branch is within limits with θ1 at the seed: None unless the
+        wrist centre is on the joint-1 axis, else the best branch at the nearest in-limit θ1.
+        """
+        if not self._on_axis(w):
+            return None
+        best: _Cand | None = None
+        for c in self._shoulder_free(w, seed, clamp):
+            q = c.q
+            d3 = math.sqrt((q[0] - seed[0]) ** 2 + (q[1] - seed[1]) ** 2 + (q[2] - seed[2]) ** 2)
+            pen = (min(bias, d3) if stay else bias) if c.branch & Branch.ELBOW_DOWN else 0.0
+            if best is None or c.cost + pen < best.cost:
+                best = c._replace(cost=c.cost + pen)
+        return best
 
     def _wrist_error(self, w: Sequence[float], q: Sequence[float]) -> float:
         """
@@ -389,31 +647,27 @@ class AnalyticIk:
         With ``ignore_limits`` every solution is returned, each joint as the 2π alias nearest the
         seed (for seeding the projected numeric solver when no branch is within limits).
         """
-        arms, clamped = self._arm(w[9], w[10], w[11], seed, clamp=False)
-        out: list[_Cand] = []
+        if len(seed) != 6 or not _seed_fits(seed):
+            seed = self._mid
+        arms, clamped = self._arm(w[9], w[10], w[11], seed[0], clamp=False)
         if clamped:
-            return out
-        for t1, t2, t3, bits, _, c1, sn1 in arms:
-            wa, wb, res = self._wrist(w, c1, sn1, t2 + self._c2 * t3, seed[3] + self._off[3])
-            for sol in (wa, wb):
-                th = (t1, t2, t3, *sol)
-                qs: list[float | None]
-                if ignore_limits:
-                    qs = [_near(t - self._off[i], seed[i]) for i, t in enumerate(th)]
-                else:
-                    qs = [self._wrap(i, t, seed[i]) for i, t in enumerate(th)]
-                if any(v is None for v in qs):
-                    continue
-                q = tuple(float(v) for v in qs if v is not None)
-                cost = math.sqrt(sum((a - b) ** 2 for a, b in zip(q, seed, strict=True)))
-                b = bits | (1 if sol[1] < 0.0 else 0)
-                out.append(_Cand(q, b, cost, False, self._wrist_error(w, q), res))  # type: ignore[arg-type]
+            return []
+        out = self._collect(w, arms, seed, ignore_limits)
+        if not out and not ignore_limits and self._on_axis(w):
+            out = self._shoulder_free(w, seed, clamp=False)
         out.sort(key=lambda c: c.cost)
         return out
 
 
 def _near(q: float, seed: float) -> float:
     return q - TAU * round((q - seed) / TAU)
+
+
+def _seed_fits(seed: Sequence[float]) -> bool:
+    """
+    Every seed joint is finite and within ±SEED_MAX_RAD (the fast check for float sequences).
+    """
+    return all(-SEED_MAX_RAD <= v <= SEED_MAX_RAD for v in seed)
 
 
 FkJac = Callable[[NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.float64]]]
@@ -482,6 +736,15 @@ class DlsIk:
         self._hi = np.asarray(q_max, dtype=float)
         self._w = np.array((1.0, 1.0, 1.0, rot_weight_m, rot_weight_m, rot_weight_m))
 
+    def _start(self, seed: Sequence[float] | NDArray[np.float64]) -> NDArray[np.float64]:
+        """
+        The seed clipped into limits; non-finite entries (np.clip keeps NaN) become mid-range.
+        """
+        q0 = np.asarray(seed, dtype=float)
+        if not np.isfinite(q0).all():
+            q0 = np.where(np.isfinite(q0), q0, 0.5 * (self._lo + self._hi))
+        return np.clip(q0, self._lo, self._hi)
+
     def solve(
         self,
         target: NDArray[np.float64],
@@ -504,7 +767,7 @@ class DlsIk:
             (q, position residual [m], rotation residual [rad]) of the best iterate.
         """
         lo, hi = self._lo, self._hi
-        q0 = np.clip(np.asarray(seed, dtype=float), lo, hi)
+        q0 = self._start(seed)
         if box is not None:
             b = box * _BOX_SHRINK
             lo, hi = np.maximum(lo, q0 - b), np.minimum(hi, q0 + b)
@@ -566,7 +829,7 @@ class DlsIk:
         Returns:
             (q, position residual [m], rotation residual [rad]).
         """
-        q0 = np.clip(np.asarray(seed, dtype=float), self._lo, self._hi)
+        q0 = self._start(seed)
         b = box * _BOX_SHRINK
         lo, hi = np.maximum(self._lo, q0 - b), np.minimum(self._hi, q0 + b)
         q = q0

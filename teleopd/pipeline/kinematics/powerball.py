@@ -19,7 +19,16 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from teleopd.pipeline.kinematics.ik import AnalyticIk, Branch, DlsIk, IkResult, IkStatus
+from teleopd.core.messages import vec6
+from teleopd.pipeline.kinematics.ik import (
+    AnalyticIk,
+    Branch,
+    DlsIk,
+    IkResult,
+    IkStatus,
+    as_pose,
+    usable_seed,
+)
 
 __all__ = [
     "DH_THESIS",
@@ -105,11 +114,9 @@ class KinematicsConfig(BaseModel):
     """Pose of the tool point (TCP) in the flange frame: FTM115 + gripper stack goes here."""
     sensor: TransformConfig = TransformConfig()
     """Pose of the F/T sensor frame in the flange frame (for compensation; not used by IK)."""
-    q_min: tuple[float, float, float, float, float, float] = tuple(  # type: ignore[assignment]
-        -v for v in MANUFACTURER_Q_MAX
-    )
+    q_min: tuple[float, float, float, float, float, float] = vec6(-v for v in MANUFACTURER_Q_MAX)
     """Manufacturer lower limits, rad (before the margin)."""
-    q_max: tuple[float, float, float, float, float, float] = MANUFACTURER_Q_MAX  # type: ignore[assignment]
+    q_max: tuple[float, float, float, float, float, float] = vec6(MANUFACTURER_Q_MAX)
     """Manufacturer upper limits, rad (before the margin)."""
     limit_margin_rad: float = Field(LIMIT_MARGIN_RAD, ge=0.0)
     """Subtracted from both ends: teleopd never commands within this of the drive limit."""
@@ -366,7 +373,7 @@ class PowerballKinematics:
         return [*rot, *wp]
 
     def _clip(self, q: Sequence[float] | NDArray[np.float64]) -> tuple[float, float, float, float, float, float]:
-        return tuple(  # type: ignore[return-value]
+        return vec6(
             min(max(float(v), lo), hi) for v, lo, hi in zip(q, self.q_min, self.q_max, strict=True)
         )
 
@@ -391,26 +398,15 @@ class PowerballKinematics:
         Returns:
             :class:`IkResult`; ``q`` is always finite and within limits.
         """
-        if seed is None:
-            seed_t: tuple[float, ...] = self.q_mid
+        # no seed, or one that cannot seed (non-finite, |q| > ik.SEED_MAX_RAD, not 6 reals): cold
+        clean = None if seed is None else usable_seed(seed)
+        seed_t: tuple[float, ...] = self.q_mid if clean is None else clean
+        if clean is None:
             continuous = False
-        else:
-            seed_t = tuple(seed.tolist() if isinstance(seed, np.ndarray) else seed)
-            if len(seed_t) != 6 or not math.isfinite(math.fsum(seed_t)):
-                seed_t, continuous = self.q_mid, False
-        x: list[float] | None
-        if isinstance(target, np.ndarray) and target.shape == (4, 4):
-            arr = target
-            x = arr.ravel().tolist()
-        else:
-            try:
-                arr = np.asarray(target, dtype=float)
-                x = arr.ravel().tolist() if arr.shape == (4, 4) else None
-            except (TypeError, ValueError):
-                x = None
-        # a sum of finite floats is finite; NaN/inf (and absurd 1e308 values) poison it
-        if x is None or not math.isfinite(sum(x)):
+        pose = as_pose(target)
+        if pose is None:
             return IkResult(self._clip(seed_t), IkStatus.INVALID_INPUT, math.inf, math.inf, -1, 0.0)
+        arr, x = pose
         cfg = self.config
         if self._analytic is None:
             return self._numeric(arr, seed_t, continuous)
@@ -522,11 +518,11 @@ class PowerballKinematics:
         """
         if self._analytic is None:
             return []
-        arr = np.asarray(target, dtype=float)
-        if arr.shape != (4, 4) or not np.all(np.isfinite(arr)):
+        pose = as_pose(target)
+        if pose is None:
             return []
-        s = tuple(seed) if seed is not None else self.q_mid
-        w = self._wrist(arr.ravel().tolist())
+        s = (None if seed is None else usable_seed(seed)) or self.q_mid
+        w = self._wrist(pose[1])
         out = []
         for c in self._analytic.all(w, s):
             step = max(abs(a - b) for a, b in zip(c.q, s, strict=True))
