@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -30,22 +31,26 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from teleopd.app.config import RatesConfig
 from teleopd.core.messages import FtRaw, JointCommand, JointState, Temperature
 from teleopd.pipeline.ft.compensation import Compensation
 from teleopd.pipeline.ft.conversion import FtConversion
-from teleopd.pipeline.ft.stage import FtPipeline, FtPipelineConfig
-from teleopd.pipeline.ft.gravity_fit import fit_arc
+from teleopd.pipeline.ft.fit import fit_arc
 from teleopd.pipeline.ft.kalman import (
     AdaptiveKalman,
+    KalmanConfig,
     ThesisKalman,
     rise_time_63,
     run_filter,
     vibration,
 )
+from teleopd.pipeline.ft.stage import FtPipeline, FtPipelineConfig
 from teleopd.pipeline.kinematics.powerball import KinematicsConfig, PowerballKinematics
 from tests import thesis_data
 
-RATE = thesis_data.FT_RATE_HZ
+RATE = thesis_data.FT_RATE_HZ       # the recordings' rate: the filters of parts 2-3 run at it
+DAEMON_FT_HZ = RatesConfig().ft_hz  # the daemon's default F/T rate: part 1's FtPipeline
+KCFG = KalmanConfig()
 WINDOW = 301
 AXES = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
 STEPS = np.array([10.0, 10.0, 10.0, 1.0, 1.0, 1.0])
@@ -96,7 +101,7 @@ def bench_cost(z: np.ndarray, n: int) -> None:
     gauges_f = np.linalg.solve(matrix, (z[:n] * counts).T).T * 50.0
     gauges = [tuple(int(v) for v in row) for row in np.clip(np.round(gauges_f), -32768, 32767)]
     per_count = tuple(tuple(float(v) / counts for v in row) for row in matrix)
-    cal = fit_arc(calibration_arc(), tool="bench")
+    cal = fit_arc(calibration_arc(), tool="bench", created_at=datetime.now(UTC))
     kin = PowerballKinematics(KinematicsConfig())
     now = time.monotonic_ns()
     raws = [FtRaw(t_ns=now + k, seq=k, gauges=g) for k, g in enumerate(gauges)]  # type: ignore[arg-type]
@@ -112,25 +117,27 @@ def bench_cost(z: np.ndarray, n: int) -> None:
     pc = time.perf_counter_ns
     for name in ("thesis", "adaptive"):
         for label, div in (("joints 250 Hz, F/T 500 Hz (daemon)", 2), ("new joint state every sample", 1)):
-            pipe = FtPipeline(FtPipelineConfig(filter=name), per_count, kin, cal)  # type: ignore[arg-type]
+            pipe = FtPipeline(FtPipelineConfig(filter=name), per_count, kin, cal,  # type: ignore[arg-type]
+                              DAEMON_FT_HZ)
             ts = np.empty(n, dtype=np.int64)
             out = None
             for k in range(n):
                 raw, js, cmd = raws[k], joints[(k // div) & 63], cmds[(k // 2) & 63]
                 t0 = pc()
-                out = pipe(raw, js, temp, cmd)
+                out = pipe(raw, js, temp, cmd, raw.t_ns)
                 ts[k] = pc() - t0
             assert out is not None and out.compensated
             us = ts[n // 10:] / 1e3
             print(f"   {name:8s} {label:36s} p50 {np.median(us):5.2f} µs  mean {us.mean():5.2f} µs  "
                   f"p99 {np.percentile(us, 99):5.2f} µs  max {us.max():6.1f} µs")
-    conv, filt, comp = FtConversion(matrix, counts, counts), AdaptiveKalman(), Compensation(cal)
+    conv, comp = FtConversion(matrix, counts, counts), Compensation(cal)
+    filt = AdaptiveKalman(KCFG, DAEMON_FT_HZ)
     w, _ = conv(gauges[0])
     y = filt(w, None)
     q5 = tuple(qs[5].tolist())
     rot = kin.sensor_rotation(q5)
     pose_np = kin.fk_sensor(q5)
-    thk = ThesisKalman()
+    thk = ThesisKalman(KCFG, DAEMON_FT_HZ)
     thk(w, None)
     print("   per stage:")
     for label, fn in (("FtConversion", lambda: conv(gauges[0])),
@@ -157,8 +164,8 @@ def main() -> None:
     bench_cost(z, min(5_000 if args.quick else args.samples, len(z)))
 
     dyn = slice(18_000, None)
-    th = run_filter(ThesisKalman(), z)
-    ad = run_filter(AdaptiveKalman(), z)
+    th = run_filter(ThesisKalman(KCFG, RATE), z)
+    ad = run_filter(AdaptiveKalman(KCFG, RATE), z)
     v_raw = vibration(z, WINDOW)[dyn].std(axis=0)
     v_th = vibration(th, WINDOW)[dyn].std(axis=0)
     v_ad = vibration(ad, WINDOW)[dyn].std(axis=0)
@@ -177,10 +184,10 @@ def main() -> None:
     for label, noise in cases:
         zs = noise.copy()
         zs[k:] += STEPS
-        r_th = [rise_time_63(run_filter(ThesisKalman(), zs)[:, i], k, STEPS[i], RATE)
-                for i in range(6)]
-        r_ad = [rise_time_63(run_filter(AdaptiveKalman(), zs)[:, i], k, STEPS[i], RATE)
-                for i in range(6)]
+        y_th = run_filter(ThesisKalman(KCFG, RATE), zs)
+        y_ad = run_filter(AdaptiveKalman(KCFG, RATE), zs)
+        r_th = [rise_time_63(y_th[:, i], k, STEPS[i], RATE) for i in range(6)]
+        r_ad = [rise_time_63(y_ad[:, i], k, STEPS[i], RATE) for i in range(6)]
         print(f"   {label}:")
         for i, a in enumerate(AXES):
             print(f"     {a}  thesis {1e3 * r_th[i]:6.1f} ms  adaptive {1e3 * r_ad[i]:6.1f} ms  "
@@ -191,14 +198,15 @@ def main() -> None:
           "is deliberately slower here):")
     seg = z[18_000:]
     pos = np.linspace(3000, len(seg) - 3000, 8).astype(int)
-    base_th, base_ad = run_filter(ThesisKalman(), seg), run_filter(AdaptiveKalman(), seg)
+    base_th = run_filter(ThesisKalman(KCFG, RATE), seg)
+    base_ad = run_filter(AdaptiveKalman(KCFG, RATE), seg)
     rt = {"thesis": np.zeros((8, 6)), "adaptive": np.zeros((8, 6))}
     for j, kk in enumerate(pos):
         zs = seg.copy()
         zs[kk:] += STEPS
         for name, cls, base in (("thesis", ThesisKalman, base_th),
                                 ("adaptive", AdaptiveKalman, base_ad)):
-            resp = run_filter(cls(), zs) - base
+            resp = run_filter(cls(KCFG, RATE), zs) - base
             rt[name][j] = [rise_time_63(resp[:, i], kk, STEPS[i], RATE) for i in range(6)]
     for i, a in enumerate(AXES):
         t_, a_ = np.median(rt["thesis"][:, i]), np.median(rt["adaptive"][:, i])

@@ -16,16 +16,8 @@ from scipy.spatial.transform import Rotation
 
 from teleopd.pipeline.ft.compensation import Compensation, CompensationConfig
 from teleopd.pipeline.ft.conversion import SENSOR_TO_FLANGE_RAD, rotate_wrenches_z
-from teleopd.pipeline.ft.gravity_fit import (
-    FtCalibration,
-    SinusoidFit,
-    ThermalAxis,
-    ThermalModel,
-    arc_position_means,
-    arc_residuals,
-    fit_arc,
-    residual_summary,
-)
+from teleopd.pipeline.ft.fit import arc_position_means, arc_residuals, fit_arc, residual_summary
+from teleopd.pipeline.ft.model import FtCalibration, SinusoidFit, ThermalAxis, ThermalModel
 
 try:
     from tests import thesis_data
@@ -185,7 +177,7 @@ class TestCompensationOnThesisArc:
         """Fit on the even degrees, compensate the odd per-position means: mean |F| <= 0.2 N,
         p95 <= 0.5 N, mean |T| <= 0.02 N·m (measured 0.110 N / 0.209 N / 0.0104 N·m)."""
         even, odd = halves
-        cal = fit_arc(even, tool="PG 070")
+        cal = fit_arc(even, tool="PG 070", created_at=T0)
         rs = residual_summary(arc_residuals(cal, arc_position_means(odd)))
         assert rs.force_norm_mean <= 0.2
         assert rs.force_norm_p95 <= 0.5

@@ -1,5 +1,7 @@
 """
-Tests of the calibration-arc fit, the thermal-drift fit, the persisted result and the report.
+Tests of the calibration-arc fit, the re-bias, the thermal-drift fit and the calibration model's
+validation (persistence: tests/services/test_calibration_store.py; report:
+tests/services/test_calibration_report.py).
 """
 
 from __future__ import annotations
@@ -7,23 +9,21 @@ from __future__ import annotations
 import json
 import math
 from datetime import UTC, datetime
-from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
-from teleopd.pipeline.ft.gravity_fit import (
-    CalibrationFileError,
-    FtCalibration,
+from teleopd.pipeline.ft.fit import (
     arc_position_means,
     arc_residuals,
     fit_arc,
     fit_thermal,
     fit_thermal_arcs,
     rebias,
-    report,
     residual_summary,
 )
+from teleopd.pipeline.ft.model import FtCalibration
 
 try:
     from tests import thesis_data
@@ -82,7 +82,7 @@ class TestFitArcSynthetic:
     def test_recovers_the_fz_gain_ratio(self) -> None:
         """An Fz read 1.7 % high gives fz_scale ≈ 1/1.017 and a zero compensated residual."""
         samples, _ = synthetic_arc(fz_read_gain=1.017)
-        cal = fit_arc(samples)
+        cal = fit_arc(samples, created_at=T0)
         assert 1.0 / 1.017 == pytest.approx(cal.fz_scale, rel=1e-5)
         assert 0.0 == pytest.approx(np.abs(arc_residuals(cal, samples)).max(), abs=1e-6)
 
@@ -90,13 +90,13 @@ class TestFitArcSynthetic:
     def test_gravity_sign_measured_from_rotations(self, sign: int) -> None:
         """With FK rotations the sign convention is measured (ATI/CRF -1, thesis +1)."""
         samples, rots = synthetic_arc(sign=sign)
-        cal = fit_arc(samples, rotations=rots)
+        cal = fit_arc(samples, rotations=rots, created_at=T0)
         assert (sign, "fit") == (cal.gravity_sign, cal.gravity_sign_source)
 
     def test_arc_geometry_reproduces_the_gravity_direction(self) -> None:
         """The fitted rigid arc gives the same base-z-in-sensor direction as the true FK."""
         samples, rots = synthetic_arc()
-        cal = fit_arc(samples)
+        cal = fit_arc(samples, created_at=T0)
         assert cal.arc is not None
         for k in (0, 400, 1399):
             r = cal.arc.orientation(float(samples[k, 0]), cal.gravity_sign)
@@ -106,26 +106,26 @@ class TestFitArcSynthetic:
     def test_noisy_arc_bias_within_noise(self) -> None:
         """With 1.4 N per-sample scatter (the thesis arc's) biases land within 0.1 N."""
         samples, _ = synthetic_arc(noise=1.4, per_pos=100)
-        cal = fit_arc(samples)
+        cal = fit_arc(samples, created_at=T0)
         np.testing.assert_allclose(cal.bias[:3], BIAS[:3], atol=0.1)
 
     def test_rejects_a_too_short_arc(self) -> None:
         """Fewer than 3 angles or under 90° of sweep cannot separate bias from gravity."""
         samples, _ = synthetic_arc()
         with pytest.raises(ValueError, match="90"):
-            fit_arc(samples[(samples[:, 0] > 0) & (samples[:, 0] < 1.0)])
+            fit_arc(samples[(samples[:, 0] > 0) & (samples[:, 0] < 1.0)], created_at=T0)
 
     def test_rejects_wrong_shape(self) -> None:
         """Samples must be (N, 7)."""
         with pytest.raises(ValueError, match="N, 7"):
-            fit_arc(np.zeros((10, 6)))
+            fit_arc(np.zeros((10, 6)), created_at=T0)
 
 
 class TestFitArcThesis:
     def test_reproduces_the_thesis_fz_and_weight(self, thesis_arc: np.ndarray) -> None:
         """Fz amplitude 14.764 N, offset -14.733 N, tool weight 14.67 N (thesis-data §1.3-1.5),
         each within 1 %."""
-        cal = fit_arc(thesis_arc, tool="PG 070", frame="sensor")
+        cal = fit_arc(thesis_arc, tool="PG 070", frame="sensor", created_at=T0)
         fz = cal.sinusoids[2]
         assert fz.amplitude == pytest.approx(14.764, rel=0.01)
         assert fz.offset == pytest.approx(-14.733, rel=0.01)
@@ -133,14 +133,14 @@ class TestFitArcThesis:
 
     def test_reproduces_scale_and_lever_arm(self, thesis_arc: np.ndarray) -> None:
         """Fz scale 0.9833 (±0.2 %) and lever arm L = max|T|/G = 0.0673 m (±1 %)."""
-        cal = fit_arc(thesis_arc)
+        cal = fit_arc(thesis_arc, created_at=T0)
         assert cal.fz_scale == pytest.approx(0.9833, rel=0.002)
         assert cal.lever_arm_m == pytest.approx(0.0673, rel=0.01)
         assert cal.com_sensor_m[2] == pytest.approx(0.0673, rel=0.01)
 
     def test_per_channel_fits_match_recomputed_table(self, thesis_arc: np.ndarray) -> None:
         """Offsets, R² and SEE equal thesis-data §1.7 to its printed precision."""
-        cal = fit_arc(thesis_arc)
+        cal = fit_arc(thesis_arc, created_at=T0)
         assert [-16.452, 3.646, -14.723] == [round(f.offset, 3) for f in cal.sinusoids[:3]]
         assert [0.0693, 0.4244, -0.0661] == [round(f.offset, 4) for f in cal.sinusoids[3:]]
         assert [0.967, 0.912, 0.997, 0.847, 0.933, 0.114] == [round(f.r2, 3)
@@ -149,58 +149,79 @@ class TestFitArcThesis:
 
     def test_thesis_arc_residual_of_own_fit(self, thesis_arc: np.ndarray) -> None:
         """On its own position means the compensated force stays under 0.35 N everywhere."""
-        cal = fit_arc(thesis_arc)
+        cal = fit_arc(thesis_arc, created_at=T0)
         res = residual_summary(arc_residuals(cal, arc_position_means(thesis_arc)))
         assert res.force_norm_max < 0.35
         assert res.torque_norm_mean < 0.02
 
 
-class TestFtCalibrationFile:
-    def test_round_trip(self, tmp_path: Path) -> None:
-        """save() then load() gives an equal model."""
-        cal = fit_arc(synthetic_arc()[0], tool="PG 070", temperature_c=23.5, created_at=T0)
-        cal.save(tmp_path / "ft_calibration.json")
-        assert cal == FtCalibration.load(tmp_path / "ft_calibration.json")
+class TestFtCalibrationValidation:
+    """The model refuses what would corrupt every compensated sample, naming the field."""
 
-    def test_previous_file_is_kept(self, tmp_path: Path) -> None:
-        """A second save keeps the first as .prev and leaves no temporary file."""
-        p = tmp_path / "state" / "ft_calibration.json"
-        first = fit_arc(synthetic_arc()[0], tool="first", created_at=T0)
-        second = first.model_copy(update={"tool": "second"})
-        first.save(p)
-        second.save(p)
-        assert "second" == FtCalibration.load(p).tool
-        assert "first" == FtCalibration.load(p.with_name(p.name + ".prev")).tool
-        assert ["ft_calibration.json", "ft_calibration.json.prev"] == sorted(
-            x.name for x in p.parent.iterdir())
+    @staticmethod
+    def raw() -> dict:
+        return json.loads(fit_arc(synthetic_arc()[0], tool="t", temperature_c=25.0,
+                                  created_at=T0).model_dump_json())
 
-    def test_records_temperature_time_and_tool(self, tmp_path: Path) -> None:
-        """The file carries the schema version, temperature, time and tool."""
-        cal = fit_arc(synthetic_arc()[0], tool="Robotiq 2F-140", temperature_c=31.0,
-                      created_at=T0)
-        cal.save(tmp_path / "c.json")
-        raw = json.loads((tmp_path / "c.json").read_text())
-        assert (1, 31.0, "Robotiq 2F-140") == (raw["schema_version"], raw["temperature_c"],
-                                               raw["tool"])
-        assert T0 == datetime.fromisoformat(raw["created_at"])
+    def test_json_round_trip(self) -> None:
+        """A fitted calibration validates back from its own JSON unchanged."""
+        cal = fit_arc(synthetic_arc()[0], tool="t", temperature_c=25.0, created_at=T0)
+        assert cal == FtCalibration.model_validate_json(cal.model_dump_json())
 
-    def test_other_schema_version_is_refused(self, tmp_path: Path) -> None:
-        """A file of another schema version raises CalibrationFileError, naming the fix."""
-        p = tmp_path / "c.json"
-        raw = json.loads(fit_arc(synthetic_arc()[0], created_at=T0).model_dump_json())
-        raw["schema_version"] = 2
-        p.write_text(json.dumps(raw))
-        with pytest.raises(CalibrationFileError, match="calibration arc"):
-            FtCalibration.load(p)
+    @pytest.mark.parametrize(("field", "index"), [
+        ("bias", 2), ("force_gain", 0), ("com_sensor_m", 1), ("weight_n", None),
+        ("temperature_c", None), ("fz_scale", None), ("lever_arm_m", None)])
+    @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+    def test_non_finite_numbers_are_refused(self, field: str, index: int | None,
+                                            bad: float) -> None:
+        """NaN or ±inf in any number is refused (a NaN bias would turn every wrench NaN)."""
+        raw = self.raw()
+        if index is None:
+            raw[field] = bad
+        else:
+            raw[field][index] = bad
+        with pytest.raises(ValidationError, match="finite number") as exc:
+            FtCalibration.model_validate(raw)
+        assert field in str(exc.value)
 
-    @pytest.mark.parametrize("content", [None, "{not json", "[]"])
-    def test_missing_or_corrupt_file(self, tmp_path: Path, content: str | None) -> None:
-        """Missing or corrupt files raise CalibrationFileError."""
-        p = tmp_path / "c.json"
-        if content is not None:
-            p.write_text(content)
-        with pytest.raises(CalibrationFileError):
-            FtCalibration.load(p)
+    def test_non_finite_in_nested_models_is_refused(self) -> None:
+        """Also inside the sinusoid fits, the arc geometry and the thermal model."""
+        raw = self.raw()
+        raw["sinusoids"][3]["offset"] = math.nan
+        with pytest.raises(ValidationError, match="sinusoids.3.offset"):
+            FtCalibration.model_validate(raw)
+        raw = self.raw()
+        raw["arc"]["q_max_rad"] = math.inf
+        with pytest.raises(ValidationError, match="finite number"):
+            FtCalibration.model_validate(raw)
+
+    @pytest.mark.parametrize("weight", [0.0, -14.5])
+    def test_non_positive_weight_is_refused(self, weight: float) -> None:
+        """A weight <= 0 is no tool: refused."""
+        raw = self.raw()
+        raw["weight_n"] = weight
+        with pytest.raises(ValidationError, match="weight_n"):
+            FtCalibration.model_validate(raw)
+
+    def test_non_positive_gain_is_refused(self) -> None:
+        raw = self.raw()
+        raw["force_gain"][2] = 0.0
+        with pytest.raises(ValidationError, match="force gains must be > 0"):
+            FtCalibration.model_validate(raw)
+
+    @pytest.mark.parametrize("version", [0, 2, "1", None])
+    def test_other_schema_version_is_refused(self, version: object) -> None:
+        """Another schema version is refused with the fix in the message."""
+        raw = self.raw()
+        raw["schema_version"] = version
+        with pytest.raises(ValidationError, match="calibration arc again"):
+            FtCalibration.model_validate(raw)
+
+    def test_direct_construction_is_validated_too(self) -> None:
+        """Not only files: building one with a NaN (e.g. in a fit) fails at once."""
+        cal = fit_arc(synthetic_arc()[0], created_at=T0)
+        with pytest.raises(ValidationError):
+            FtCalibration(**{**dict(cal), "bias": (math.nan,) * 6})
 
 
 class TestRebias:
@@ -228,10 +249,21 @@ class TestRebias:
         new = rebias(cal, rows[:, 1:], rots, temperature_c=30.0, at=T0)
         np.testing.assert_allclose(new.bias, BIAS + drift, atol=1e-9)
         with pytest.raises(ValueError, match="orientations"):
-            rebias(cal, rows[:, 1:], rots[:5], temperature_c=30.0)
+            rebias(cal, rows[:, 1:], rots[:5], temperature_c=30.0, at=T0)
         # one orientation for all samples would be wrong while the wrist turns
-        wrong = rebias(cal, rows[:, 1:], np.repeat(rots[:1], len(rows), axis=0), temperature_c=30.0)
+        wrong = rebias(cal, rows[:, 1:], np.repeat(rots[:1], len(rows), axis=0),
+                       temperature_c=30.0, at=T0)
         assert np.abs(np.asarray(wrong.bias) - (BIAS + drift)).max() > 1e-3
+
+    def test_non_finite_readings_are_refused(self) -> None:
+        """A NaN reading cannot become the bias (model_copy would not validate it)."""
+        samples, _ = synthetic_arc()
+        cal = fit_arc(samples, temperature_c=25.0, created_at=T0)
+        bad = samples[700, 1:].copy()
+        bad[2] = math.nan
+        assert cal.arc is not None
+        with pytest.raises(ValueError, match="not finite"):
+            rebias(cal, bad, cal.arc.orientation(0.0), temperature_c=30.0, at=T0)
 
 
 class TestFitThermal:
@@ -279,6 +311,11 @@ class TestFitThermal:
         assert (False,) * 6 == m.included
         assert 0.0125 == pytest.approx(m.axes[0].change)
 
+    def test_non_finite_input_is_refused(self) -> None:
+        """A NaN temperature (an arc recorded without a thermometer) is refused, not fitted."""
+        with pytest.raises(ValueError, match="finite"):
+            fit_thermal([25.0, math.nan, 35.0], np.zeros((3, 6)))
+
     @pytest.mark.parametrize("temps", [[25.0, 30.0], [33.0, 33.0, 33.0]])
     def test_needs_three_temperatures(self, temps: list[float]) -> None:
         """Fewer than 3 arcs or a single temperature (like the public 33 °C run) give no slope."""
@@ -308,20 +345,3 @@ class TestResidualSummary:
         assert [0.918, 0.664, 0.447] == [round(v, 3) for v in rs.std[:3]]
         assert (1.093, 0.069) == (round(rs.force_norm_mean, 3), round(rs.torque_norm_mean, 3))
         assert (4.837, 0.547) == (round(rs.force_norm_max, 3), round(rs.torque_norm_max, 3))
-
-
-class TestReport:
-    def test_writes_plots_and_numbers(self, tmp_path: Path) -> None:
-        """report() writes two PNGs and a JSON/text summary holding the fitted numbers."""
-        samples, _ = synthetic_arc(noise=0.1)
-        cal = fit_arc(samples, tool="PG 070", created_at=T0)
-        paths = report(cal, samples, tmp_path)
-        names = sorted(p.name for p in paths)
-        assert ["arc_fit.png", "arc_residuals.png", "summary.json", "summary.txt"] == names
-        for p in paths:
-            if p.suffix == ".png":
-                assert b"\x89PNG" == p.read_bytes()[:4]
-        summary = json.loads((tmp_path / "summary.json").read_text())
-        assert cal.weight_n == summary["calibration"]["weight_n"]
-        assert summary["compensated_position_means"]["force_norm_mean"] < 0.2
-        assert "weight G" in (tmp_path / "summary.txt").read_text()

@@ -27,7 +27,8 @@ try:
 except ModuleNotFoundError:  # tests/ is not a package: pytest put tests/ itself on sys.path
     import thesis_data  # type: ignore[no-redef]
 
-RATE = thesis_data.FT_RATE_HZ
+RATE = thesis_data.FT_RATE_HZ  # the recordings' own rate (600 Hz, thesis-data.md §0)
+CFG = KalmanConfig()
 WINDOW = 301  # 0.5 s centred moving average at 600 Hz
 DYNAMIC = slice(18_000, None)  # 30 s to the end (issue #5)
 STATIC = slice(0, 12_000)  # 0-20 s (thesis-data.md §3.1)
@@ -73,12 +74,12 @@ def dynamic_recording() -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def thesis_run(dynamic_recording: np.ndarray) -> np.ndarray:
-    return run_filter(ThesisKalman(), dynamic_recording)
+    return run_filter(ThesisKalman(CFG, RATE), dynamic_recording)
 
 
 @pytest.fixture(scope="module")
 def adaptive_run(dynamic_recording: np.ndarray) -> np.ndarray:
-    return run_filter(AdaptiveKalman(), dynamic_recording)
+    return run_filter(AdaptiveKalman(CFG, RATE), dynamic_recording)
 
 
 class TestKalmanConfig:
@@ -97,11 +98,39 @@ class TestKalmanConfig:
         with pytest.raises(ValidationError):
             KalmanConfig(r_forces=9.0)  # type: ignore[call-arg]
 
+    def test_rejects_the_removed_sample_rate(self) -> None:
+        """An old config that still sets kalman.sample_rate_hz is told where the rate went."""
+        with pytest.raises(ValidationError, match="rates.ft_hz"):
+            KalmanConfig.model_validate({"sample_rate_hz": 500.0})
+
+
+class TestSampleRate:
+    @pytest.mark.parametrize("rate", [0.0, -1.0, math.inf, math.nan])
+    def test_rejects_an_impossible_rate(self, rate: float) -> None:
+        """Both filters refuse a rate that is not a finite positive number."""
+        for cls in (ThesisKalman, AdaptiveKalman):
+            with pytest.raises(ValueError, match="sample_rate_hz"):
+                cls(CFG, rate)
+
+    @pytest.mark.parametrize("rate", [250.0, 500.0, 600.0, 1000.0])
+    def test_attack_time_is_in_seconds_at_any_rate(self, rate: float) -> None:
+        """The vibration estimate rises with the configured attack time in seconds whatever the
+        rate it is built for: after attack_s of steady large increments it has covered
+        1 - 1/e of the way (the clip is out of reach for a ±1 alternating signal)."""
+        f = AdaptiveKalman(KalmanConfig(clip=1e6), rate)
+        n = int(round(CFG.attack_s * rate))
+        z = np.tile([[1.0] * 6, [-1.0] * 6], (n // 2 + 1, 1))[: n + 1]
+        run_filter(f, z)
+        v0, u = CFG.vibration_std_lo[0] ** 2, 0.5 * 2.0 ** 2
+        frac = (f.vibration_std[0] ** 2 - v0) / (u - v0)
+        assert frac == pytest.approx(1.0 - math.exp(-1.0), abs=0.01)
+        assert rate == f.sample_rate_hz
+
 
 class TestThesisKalman:
     def test_first_sample_seeds_the_state(self) -> None:
         """The filter is hot-started from the first reading (CRF), so it does not ramp from 0."""
-        f = ThesisKalman()
+        f = ThesisKalman(CFG, RATE)
         z = (1.0, -2.0, 3.0, 0.1, -0.2, 0.3)
         assert z == f(z, None)
 
@@ -111,19 +140,19 @@ class TestThesisKalman:
         z = rng.normal(0.0, 2.0, (500, 6)) + np.array([1, 2, 3, 0.1, 0.2, 0.3])
         expected = np.column_stack([reference_filter(z[:, i], 9.0 if i < 3 else 0.3)
                                     for i in range(6)])
-        actual = run_filter(ThesisKalman(), z)
+        actual = run_filter(ThesisKalman(CFG, RATE), z)
         np.testing.assert_allclose(actual, expected, rtol=0, atol=1e-12)
 
     def test_gain_converges_to_the_steady_state(self) -> None:
         """K_ss = 0.01049 (R = 9) and 0.05609 (R = 0.3) at Q = 1e-3 (thesis-data.md §4.2)."""
-        f = ThesisKalman()
+        f = ThesisKalman(CFG, RATE)
         run_filter(f, np.zeros((5000, 6)))
         assert [0.01049] * 3 + [0.05609] * 3 == [round(g, 5) for g in f.gains]
         assert 0.01049 == round(steady_state_gain(1e-3, 9.0), 5)
 
     def test_reset_reseeds(self) -> None:
         """After reset() the next sample is taken as is, whatever the history."""
-        f = ThesisKalman()
+        f = ThesisKalman(CFG, RATE)
         f((0.0,) * 6, None)
         f((5.0,) * 6, None)
         f.reset()
@@ -133,7 +162,7 @@ class TestThesisKalman:
         """A 10 N step reaches 63 % after ~157 ms at 600 Hz (τ = 0.158 s, thesis-data §4.2)."""
         rng = np.random.default_rng(2)
         z = static_step(rng.normal(0.0, 0.137, (3000, 6)), 1500)
-        f = ThesisKalman()
+        f = ThesisKalman(CFG, RATE)
         run_filter(f, np.zeros((3000, 6)))  # steady state, as after seconds of running
         rt = rise_times(run_filter(f, z), 1500)
         assert rt[0] == pytest.approx(0.157, abs=0.004)
@@ -152,7 +181,7 @@ class TestThesisKalman:
 class TestAdaptiveKalman:
     def test_first_sample_seeds_the_state(self) -> None:
         """Like the thesis filter, the first reading seeds the state."""
-        f = AdaptiveKalman()
+        f = AdaptiveKalman(CFG, RATE)
         z = (1.0, -2.0, 3.0, 0.1, -0.2, 0.3)
         assert z == f(z, None)
 
@@ -160,7 +189,7 @@ class TestAdaptiveKalman:
     @given(st.lists(st.floats(-200, 200), min_size=6, max_size=6))
     def test_constant_input_is_a_fixed_point(self, z: list[float]) -> None:
         """A constant reading comes out unchanged, at any level, and R stays static."""
-        f = AdaptiveKalman()
+        f = AdaptiveKalman(CFG, RATE)
         out = run_filter(f, np.tile(z, (50, 1)))
         np.testing.assert_allclose(out[-1], z, rtol=0, atol=1e-9)
         assert f.r_current == pytest.approx(tuple(0.1 * r for r in KalmanConfig().r_axes()))
@@ -170,15 +199,15 @@ class TestAdaptiveKalman:
         rng = np.random.default_rng(3)
         std = np.array([0.1374, 0.1283, 0.1344, 0.0065, 0.0074, 0.0015])
         z = static_step(rng.normal(0.0, 1.0, (4000, 6)) * std, 3000)
-        thesis = rise_times(run_filter(ThesisKalman(), z), 3000)
-        adaptive = rise_times(run_filter(AdaptiveKalman(), z), 3000)
+        thesis = rise_times(run_filter(ThesisKalman(CFG, RATE), z), 3000)
+        adaptive = rise_times(run_filter(AdaptiveKalman(CFG, RATE), z), 3000)
         assert all(a <= 0.5 * t for a, t in zip(adaptive, thesis, strict=True)), (adaptive, thesis)
 
     def test_step_does_not_look_like_vibration(self) -> None:
         """The clipped estimator leaves R near the static value after a contact step."""
         rng = np.random.default_rng(4)
         z = static_step(rng.normal(0.0, 0.13, (2000, 6)) * [1, 1, 1, 0.05, 0.05, 0.01], 1000)
-        f = AdaptiveKalman()
+        f = AdaptiveKalman(CFG, RATE)
         run_filter(f, z[:1010])
         assert f.r_current[0] < 1.5 * 0.9
         assert 0 == f.vibrating_samples
@@ -188,7 +217,7 @@ class TestAdaptiveKalman:
         rng = np.random.default_rng(5)
         quiet = rng.normal(0.0, 0.13, (600, 6)) * [1, 1, 1, 0.05, 0.05, 0.01]
         shaking = rng.normal(0.0, 2.5, (120, 6)) * [1, 1, 1, 0.08, 0.08, 0.014]
-        f = AdaptiveKalman()
+        f = AdaptiveKalman(CFG, RATE)
         run_filter(f, np.vstack([quiet, shaking]))
         assert tuple(4.0 * r for r in KalmanConfig().r_axes()) == pytest.approx(f.r_current)
 
@@ -200,15 +229,15 @@ class TestAdaptiveKalman:
         n = int(ramp_ms * RATE / 1000)
         z = rng.normal(0.0, 0.137, (4000, 6)) * [1, 1, 1, 0.05, 0.05, 0.01]
         z += np.clip((np.arange(4000) - 2999) / n, 0.0, 1.0)[:, None] * [10, 10, 10, 1, 1, 1]
-        thesis = rise_times(run_filter(ThesisKalman(), z), 3000)
-        adaptive = rise_times(run_filter(AdaptiveKalman(), z), 3000)
+        thesis = rise_times(run_filter(ThesisKalman(CFG, RATE), z), 3000)
+        adaptive = rise_times(run_filter(AdaptiveKalman(CFG, RATE), z), 3000)
         assert all(a <= 0.5 * t for a, t in zip(adaptive[:3], thesis[:3], strict=True)), \
             (adaptive, thesis)
         assert all(a <= t for a, t in zip(adaptive, thesis, strict=True)), (adaptive, thesis)
 
     def test_accel_hint_raises_r_before_vibration_shows(self) -> None:
         """A commanded acceleration at accel_hi gives the vibration R on a quiet signal."""
-        f = AdaptiveKalman()
+        f = AdaptiveKalman(CFG, RATE)
         z = np.zeros((10, 6))
         run_filter(f, z, accel_hint=np.full(10, 1.0))
         assert tuple(4.0 * r for r in KalmanConfig().r_axes()) == pytest.approx(f.r_current)
@@ -218,14 +247,14 @@ class TestAdaptiveKalman:
         """A zero hint does not lower R below what the innovations say."""
         rng = np.random.default_rng(6)
         z = rng.normal(0.0, 2.5, (300, 6))
-        bare, hinted = AdaptiveKalman(), AdaptiveKalman()
+        bare, hinted = AdaptiveKalman(CFG, RATE), AdaptiveKalman(CFG, RATE)
         expected = run_filter(bare, z)
         actual = run_filter(hinted, z, accel_hint=np.zeros(300))
         np.testing.assert_array_equal(expected, actual)
 
     def test_reset_restarts_static(self) -> None:
         """reset() reseeds the state and forgets the vibration estimate."""
-        f = AdaptiveKalman()
+        f = AdaptiveKalman(CFG, RATE)
         run_filter(f, np.random.default_rng(7).normal(0.0, 3.0, (300, 6)))
         f.reset()
         assert (2.0,) * 6 == f((2.0,) * 6, None)
@@ -239,8 +268,8 @@ class TestAdaptiveKalman:
         sos = butter(2, [2.0, 50.0], btype="band", fs=RATE, output="sos")
         band = sosfilt(sos, rng.normal(size=(12_000, 6)), axis=0)
         band *= np.array([2.49, 2.47, 2.59, 0.19, 0.22, 0.034]) / band.std(axis=0)
-        t = vibration(run_filter(ThesisKalman(), band), WINDOW)[1200:].std(axis=0)
-        a = vibration(run_filter(AdaptiveKalman(), band), WINDOW)[1200:].std(axis=0)
+        t = vibration(run_filter(ThesisKalman(CFG, RATE), band), WINDOW)[1200:].std(axis=0)
+        a = vibration(run_filter(AdaptiveKalman(CFG, RATE), band), WINDOW)[1200:].std(axis=0)
         assert all(a <= t), (a, t)
 
     def test_recorded_vibration_no_worse_than_thesis(self, dynamic_recording: np.ndarray,
@@ -259,8 +288,8 @@ class TestAdaptiveKalman:
         """A step in the recording's own static noise: 63 % in <= half the thesis filter's
         time (measured ~48 ms vs ~157 ms on the forces)."""
         z = static_step(dynamic_recording[STATIC], 6000)
-        thesis = rise_times(run_filter(ThesisKalman(), z), 6000)
-        adaptive = rise_times(run_filter(AdaptiveKalman(), z), 6000)
+        thesis = rise_times(run_filter(ThesisKalman(CFG, RATE), z), 6000)
+        adaptive = rise_times(run_filter(AdaptiveKalman(CFG, RATE), z), 6000)
         assert thesis[0] == pytest.approx(0.157, abs=0.004)
         assert all(a <= 0.5 * t for a, t in zip(adaptive, thesis, strict=True)), (adaptive, thesis)
         assert all(not math.isinf(a) for a in adaptive)

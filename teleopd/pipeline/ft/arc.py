@@ -1,7 +1,7 @@
 """
 The calibration-arc procedure (thesis 3.4; protocols.md §5.9): joint 5 sweeps through ±140°
 in a pose where its axis is horizontal, so the tool's weight turns through the sensor frame and
-bias, weight and lever arm can be fitted (``gravity_fit.fit_arc``).
+bias, weight and lever arm can be fitted (``pipeline.ft.fit.fit_arc``).
 
 Pure: the arm-control task calls ``target(t_s, q)`` every tick for the joint target and
 ``record(q, wrench, rotation)`` with the newest unfiltered flange-frame wrench; it never waits.
@@ -214,7 +214,7 @@ class BiasHold(_Routine):
     """
     Re-bias in a known pose (CRF's bias update): average the contact-free sensor for
     ``rebias_s``; FK makes the pose known, so the tool's gravity load is removed exactly and the
-    remainder is the new bias (``gravity_fit.rebias``).
+    remainder is the new bias (``pipeline.ft.fit.rebias``).
 
     ``pose`` given (the calibration pose by default): ramp there, settle, sample, ramp back, like
     the arc.  ``pose`` None: hold where the arm stands (no motion).

@@ -18,7 +18,7 @@ along -z_B reads -z_B). ``fit_arc(rotations=FK)`` measures s; check it in two po
 Per sample (plain floats, no numpy)::
 
     b  = bias + slope·(T - T_cal)      (thermal axes included in the model, T known)
-    f  = force_gain ⊙ (F - b_F)        (Fz gain correction, gravity_fit docstring)
+    f  = force_gain ⊙ (F - b_F)        (Fz gain correction, ``pipeline.ft.model``)
     t  = T - b_T
     Fg = s·G·R[2, :]                   (Rᵀ·(0, 0, s·G))
     τg = com × Fg                      (Eq. 3.18 with the lever arm as a vector)
@@ -39,7 +39,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from teleopd.pipeline.ft.gravity_fit import FtCalibration
+from teleopd.pipeline.ft.model import FtCalibration
 
 Wrench6 = tuple[float, float, float, float, float, float]
 
@@ -88,12 +88,12 @@ class Compensation:
         self._sg = float(calibration.gravity_sign * calibration.weight_n)
         self._com = tuple(float(c) for c in calibration.com_sensor_m)
         th = calibration.thermal
-        self._thermal = bool(self.config.thermal and th is not None
-                             and calibration.temperature_c is not None
+        t_cal = calibration.temperature_c
+        self._thermal = bool(self.config.thermal and th is not None and t_cal is not None
                              and any(th.included))
-        if th is not None and self._thermal:
+        if th is not None and t_cal is not None and self._thermal:
             self._slope = tuple(a.slope_per_c if a.included else 0.0 for a in th.axes)
-            self._t_cal = float(calibration.temperature_c)  # type: ignore[arg-type]
+            self._t_cal = float(t_cal)
             self._t_lo = th.t_min_c - self.config.thermal_margin_c
             self._t_hi = th.t_max_c + self.config.thermal_margin_c
         else:

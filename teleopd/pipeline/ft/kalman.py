@@ -30,9 +30,13 @@ about 0.28 N (Fz) / 0.013 N·m (Ty) / 0.004 N·m (Tz) and its dynamic 5th percen
 0.047 N·m / 0.023 N·m; the thresholds sit between. The attack (0.1 s) and clip (4) are the
 slowest/lowest that keep contact *ramps* of 10-50 ms (metal contacts, thesis §3.3.2) from raising
 R: with a 33 ms attack and clip 9 a 20 ms ramp rose slower than with the thesis filter. Vibration
-onset then takes ~0.1-0.2 s to detect; the acceleration hint covers it when known. Q and R are
-per sample, as in the thesis: at another rate the time constants scale with it (set
-``sample_rate_hz`` to the real F/T rate for the attack/release times).
+onset then takes ~0.1-0.2 s to detect; the acceleration hint covers it when known.
+
+Rate: the filters take ``sample_rate_hz`` in their constructor, the rate the F/T task really
+runs at (``rates.ft_hz``), not a config value of their own that could disagree with it; the
+attack/release times are converted to samples with it.  Q and R stay per sample, as in the thesis
+and CRF (their values are the thesis's at 600 Hz): at another rate the filter's own time
+constants scale with the rate, which is the thesis filter's behaviour.
 
 The per-sample path is plain Python floats (no numpy): the whole F/T pipeline has 15 µs.
 """
@@ -63,9 +67,7 @@ class KalmanConfig(BaseModel):
     q: float = Field(default=1e-3, gt=0.0, description="process variance per sample, all axes")
     p0: float = Field(default=5.0, gt=0.0, description="initial covariance (thesis, CRF)")
 
-    # Adaptive variant -----------------------------------------------------------------------
-    sample_rate_hz: float = Field(default=600.0, gt=0.0,
-                                  description="converts the time constants below to samples")
+    # Adaptive variant (time constants in seconds: the filter gets the sample rate) ---------
     static_r_scale: float = Field(default=0.1, gt=0.0,
                                   description="R when static, as a fraction of r_force/r_torque")
     vibration_r_scale: float = Field(default=4.0, gt=0.0,
@@ -92,6 +94,14 @@ class KalmanConfig(BaseModel):
     accel_hi: float = Field(default=1.0, gt=0.0,
                             description="commanded acceleration [rad/s²] of full vibration")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _no_rate(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "sample_rate_hz" in data:
+            raise ValueError("sample_rate_hz is no longer a filter setting: the filter runs at "
+                             "rates.ft_hz; remove it from [ft_pipeline] kalman")
+        return data
+
     @model_validator(mode="after")
     def _check(self) -> KalmanConfig:
         if self.static_r_scale > self.vibration_r_scale:
@@ -112,6 +122,13 @@ class KalmanConfig(BaseModel):
         return (f, f, f, t, t, t)
 
 
+def _rate(sample_rate_hz: float) -> float:
+    r = float(sample_rate_hz)
+    if not (math.isfinite(r) and r > 0.0):
+        raise ValueError(f"sample_rate_hz must be a finite rate > 0, got {sample_rate_hz!r}")
+    return r
+
+
 def steady_state_gain(q: float, r: float) -> float:
     """
     Steady-state gain of the scalar random-walk filter: K = P⁻/(P⁻+R), P⁻ = (Q+√(Q²+4QR))/2.
@@ -125,12 +142,16 @@ class ThesisKalman:
     The thesis/CRF filter: six independent scalar random-walk Kalman filters, fixed R and Q.
 
     Hot-started from the first sample (x = z, P = P0). Counter: ``samples``.
+
+    ``sample_rate_hz`` is the rate the samples arrive at (interface shared with
+    ``AdaptiveKalman``); Q and R are per sample, so nothing here depends on it.
     """
 
-    __slots__ = ("_p", "_q", "_r", "_x", "config", "samples")
+    __slots__ = ("_p", "_q", "_r", "_x", "config", "sample_rate_hz", "samples")
 
-    def __init__(self, config: KalmanConfig | None = None) -> None:
-        self.config = config or KalmanConfig()
+    def __init__(self, config: KalmanConfig, sample_rate_hz: float) -> None:
+        self.config = config
+        self.sample_rate_hz = _rate(sample_rate_hz)
         self._r = list(self.config.r_axes())
         self._q = self.config.q
         self._x = [0.0] * 6
@@ -191,10 +212,11 @@ class AdaptiveKalman:
 
     __slots__ = ("_alo", "_aspan_inv", "_clip", "_lam_dn", "_lam_up", "_p", "_q", "_r_now",
                  "_rs", "_rspan", "_v", "_vlo", "_vspan_inv", "_x", "_z", "accel_hint_samples",
-                 "config", "samples", "vibrating_samples")
+                 "config", "sample_rate_hz", "samples", "vibrating_samples")
 
-    def __init__(self, config: KalmanConfig | None = None) -> None:
-        c = self.config = config or KalmanConfig()
+    def __init__(self, config: KalmanConfig, sample_rate_hz: float) -> None:
+        c = self.config = config
+        rate = self.sample_rate_hz = _rate(sample_rate_hz)
         r = c.r_axes()
         self._q = c.q
         self._rs = [c.static_r_scale * ri for ri in r]
@@ -202,8 +224,8 @@ class AdaptiveKalman:
         self._vlo = [lo * lo for lo in c.vibration_std_lo]
         self._vspan_inv = [1.0 / (hi * hi - lo * lo)
                            for lo, hi in zip(c.vibration_std_lo, c.vibration_std_hi, strict=True)]
-        self._lam_up = 1.0 - math.exp(-1.0 / (c.sample_rate_hz * c.attack_s))
-        self._lam_dn = 1.0 - math.exp(-1.0 / (c.sample_rate_hz * c.release_s))
+        self._lam_up = 1.0 - math.exp(-1.0 / (rate * c.attack_s))
+        self._lam_dn = 1.0 - math.exp(-1.0 / (rate * c.release_s))
         self._clip = c.clip
         self._alo = c.accel_lo
         self._aspan_inv = 1.0 / (c.accel_hi - c.accel_lo)
@@ -328,7 +350,7 @@ def vibration(y: Any, window: int) -> NDArray[np.float64]:
     Deviation from a centred moving average of ``window`` samples (the vibration measure of
     issue #5: 0.5 s = 301 samples at 600 Hz), per column.
     """
-    from scipy.ndimage import uniform_filter1d  # type: ignore[import-untyped]
+    from scipy.ndimage import uniform_filter1d  # type: ignore[import-untyped]  # no scipy-stubs yet
 
     a = np.asarray(y, dtype=np.float64)
     return np.asarray(a - uniform_filter1d(a, size=window, axis=0, mode="nearest"))

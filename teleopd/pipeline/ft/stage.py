@@ -2,34 +2,30 @@
 The force-torque chain of one sample: gauges -> flange-frame wrench -> Kalman filter ->
 bias/gravity/thermal compensation -> contact wrench in the BASE frame.
 
-Composes the pure stages (``ft_calibration``, ``kalman``, ``compensation``); the sensor's
+Composes the pure stages (``conversion``, ``kalman``, ``compensation``); the sensor's
 orientation comes from forward kinematics of the newest joint state, the temperature from the
 thermometer channel (held last-good by its driver), the vibration hint from the newest joint
-command.  Without a calibration file the chain still filters, but publishes nothing to the
-feedback path: an uncompensated reading can be off by 40 N, which the operator must not feel.
+command.  Without a calibration the chain still filters, but publishes nothing to the feedback
+path: an uncompensated reading can be off by 40 N, which the operator must not feel.
+
+Pure, so it can be replayed and tested without a daemon: the caller (the F/T task) loads the
+calibration (``services.calibration.store``), gives the real F/T rate (the filter's time
+constants depend on it) and passes the tick time in; nothing here reads a clock or logs.
 """
 
 from __future__ import annotations
 
 import math
-import time
-from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import pydantic
-import structlog
 
 from teleopd.core.messages import Frame, FtRaw, JointCommand, JointState, Temperature, Wrench
 from teleopd.pipeline.ft.compensation import Compensation, CompensationConfig
 from teleopd.pipeline.ft.conversion import FtConversion, FtConversionConfig
-from teleopd.pipeline.ft.gravity_fit import CalibrationFileError, FtCalibration
 from teleopd.pipeline.ft.kalman import AdaptiveKalman, KalmanConfig, ThesisKalman
+from teleopd.pipeline.ft.model import FtCalibration
 from teleopd.pipeline.kinematics.powerball import PowerballKinematics
-
-if TYPE_CHECKING:
-    from teleopd.app.daemon import Daemon
-
-log = structlog.get_logger(__name__, task="ft")
 
 
 class FtPipelineConfig(pydantic.BaseModel):
@@ -38,7 +34,7 @@ class FtPipelineConfig(pydantic.BaseModel):
     model_config = pydantic.ConfigDict(extra="forbid")
 
     filter: Literal["adaptive", "thesis"] = "adaptive"
-    kalman: KalmanConfig = KalmanConfig(sample_rate_hz=500.0)
+    kalman: KalmanConfig = KalmanConfig()   # the rate is rates.ft_hz, given to FtPipeline
     conversion: FtConversionConfig = FtConversionConfig()
     compensation: CompensationConfig = CompensationConfig()
     calibration_file: str = "ft_calibration.json"   # relative to the daemon's state_dir
@@ -47,14 +43,28 @@ class FtPipelineConfig(pydantic.BaseModel):
 
 
 class FtPipeline:
-    """One call per raw sample; returns the base-frame contact wrench or None."""
+    """
+    One call per raw sample; returns the base-frame contact wrench or None.
+
+    Args:
+        cfg: the ``[ft_pipeline]`` section.
+        matrix: the sensor's calibration matrix (gauge counts -> N, N·m).
+        kin: forward kinematics for the sensor orientation.
+        calibration: bias/gravity/thermal calibration, None until one exists.
+        sample_rate_hz: the rate ``__call__`` is called at (``rates.ft_hz``).
+
+    Counters: ``no_pose`` (calibrated samples dropped for lack of a joint state).
+    """
 
     def __init__(self, cfg: FtPipelineConfig, matrix: tuple[tuple[float, ...], ...],
-                 kin: PowerballKinematics, calibration: FtCalibration | None) -> None:
+                 kin: PowerballKinematics, calibration: FtCalibration | None,
+                 sample_rate_hz: float) -> None:
         self.cfg = cfg
+        self.sample_rate_hz = float(sample_rate_hz)
         self.convert = FtConversion(matrix, 1.0, 1.0, cfg.conversion)
         self.filter: ThesisKalman | AdaptiveKalman = (
-            AdaptiveKalman(cfg.kalman) if cfg.filter == "adaptive" else ThesisKalman(cfg.kalman))
+            AdaptiveKalman(cfg.kalman, sample_rate_hz) if cfg.filter == "adaptive"
+            else ThesisKalman(cfg.kalman, sample_rate_hz))
         self.kin = kin
         self.compensation: Compensation | None = None
         self.calibration: FtCalibration | None = None
@@ -68,22 +78,17 @@ class FtPipeline:
         self._rot: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0),) * 3
         self._rot_seq, self._rot_t_ns = -1, -1   # joint sample _rot was computed from
 
-    @classmethod
-    def from_daemon(cls, d: Daemon) -> FtPipeline:
-        cfg: FtPipelineConfig = d.cfg.section("ft_pipeline")
-        assert d.ft is not None
-        kin = PowerballKinematics(d.cfg.section("kinematics"))
-        path = calibration_path(d)
-        cal = load_calibration(path)
-        return cls(cfg, d.ft.calibration_matrix(), kin, cal)
-
     def set_calibration(self, calibration: FtCalibration | None) -> None:
         self.calibration = calibration
         self.compensation = (Compensation(calibration, self.cfg.compensation)
                              if calibration is not None else None)
 
     def __call__(self, raw: FtRaw, joints: JointState | None, temperature: Temperature | None,
-                 command: JointCommand | None) -> Wrench | None:
+                 command: JointCommand | None, t_ns: int) -> Wrench | None:
+        """
+        Process one raw sample at tick time ``t_ns`` (``time.monotonic_ns`` base, the clock of
+        the messages' ``t_ns``): it dates the temperature against ``temperature_max_age_s``.
+        """
         w, saturated = self.convert(raw.gauges, raw.saturated)
         self.last_raw_flange = w
         self.last_raw_t_ns = raw.t_ns
@@ -111,7 +116,7 @@ class FtPipeline:
         r = self._rot
         temp_c = None
         if temperature is not None and temperature.valid and (
-                time.monotonic_ns() - temperature.t_ns) * 1e-9 <= self.cfg.temperature_max_age_s:
+                t_ns - temperature.t_ns) * 1e-9 <= self.cfg.temperature_max_age_s:
             temp_c = temperature.celsius
         res = self.compensation(f, r, temp_c)
         c = res.wrench
@@ -121,24 +126,3 @@ class FtPipeline:
         return Wrench(t_ns=raw.t_ns, seq=self._seq, frame=Frame.BASE, force=(c[0], c[1], c[2]),
                       torque=(c[3], c[4], c[5]), saturated=saturated, compensated=True)
 
-
-def calibration_path(d: Daemon) -> Path:
-    cfg: FtPipelineConfig = d.cfg.section("ft_pipeline")
-    return Path(d.root.state_dir).expanduser() / cfg.calibration_file
-
-
-def load_calibration(path: Path) -> FtCalibration | None:
-    """The persisted calibration, or None (logged) when missing or unreadable."""
-    if not path.exists():
-        log.warning("ft_calibration_missing", path=str(path),
-                    action="run `teleopctl calibrate`; no contact wrench until then")
-        return None
-    try:
-        cal = FtCalibration.load(path)
-    except CalibrationFileError as exc:
-        log.error("ft_calibration_unreadable", path=str(path), error=str(exc),
-                  action="run `teleopctl calibrate`; the previous file is kept as *.prev")
-        return None
-    log.info("ft_calibration_loaded", path=str(path), created_at=str(cal.created_at),
-             temperature_c=cal.temperature_c, tool=cal.tool, weight_n=round(cal.weight_n, 3))
-    return cal
