@@ -16,15 +16,13 @@ import enum
 import warnings
 from abc import ABC
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import pydantic
 import structlog
 
 from teleopd.core.errors import DriverError
-
-if TYPE_CHECKING:
-    from teleopd.sim.rig import SimRig
+from teleopd.core.keys import Resources
 
 
 class DriverConfig(pydantic.BaseModel):
@@ -62,18 +60,19 @@ class Health:
                 "counters": dict(self.counters)}
 
 
-@dataclass
+@dataclass(frozen=True)
 class DriverContext:
-    """What the daemon hands to every driver: the simulated rig (when configured) and a name."""
+    """
+    What the composition root hands to every driver: typed shared resources.
 
-    sim: SimRig | None = None
-    extras: dict[str, Any] = field(default_factory=dict)
+    Keys (``teleopd.core.keys.Key``) are defined by the code that owns a resource, e.g.
+    ``teleopd.drivers.resources.ZENOH_SESSION`` for the daemon's zenoh session; a driver reads
+    ``self.context.resources.get(KEY)`` (optional) or ``[KEY]`` (required).  Endpoint options
+    (bus channel, serial port) reach a driver as real endpoints: the root resolves any aliases
+    before the driver is created.
+    """
 
-    def require_sim(self, who: str) -> SimRig:
-        if self.sim is None:
-            raise DriverError(f"{who} is a simulated driver but no [sim] rig is configured; "
-                              "add a [sim] table or pick a hardware driver")
-        return self.sim
+    resources: Resources = field(default_factory=Resources)
 
 
 class Driver(ABC):
@@ -141,6 +140,21 @@ class Driver(ABC):
     @property
     def active(self) -> bool:
         return self.state is Lifecycle.ACTIVE
+
+    def _endpoint(self, option: str, value: str) -> str:
+        """
+        A device endpoint option (bus channel, serial port) as given, refusing ``sim:<device>``.
+
+        ``sim:`` names are resolved by the composition root (``teleopd.sim.rig.resolve_options``)
+        before the driver is built; one reaching a driver means nobody resolved it.
+        """
+        if value.startswith("sim:"):
+            raise DriverError(
+                f"{self.name}: {option} = {value!r} is a simulator endpoint that was not resolved; "
+                "the daemon resolves sim:<device> against its [sim] rig before creating drivers "
+                "(teleopd.sim.rig.resolve_options); pass a real endpoint when building a driver "
+                "by hand")
+        return value
 
     async def _transition(self, what: str, hook: Any, allowed: tuple[Lifecycle, ...],
                           target: Lifecycle) -> None:

@@ -4,18 +4,25 @@ The simulated rig: one physics model plus the device simulators that expose it o
 Device simulators speak the real wire protocols (SMP and FTM115 on python-can ``virtual``
 buses, the Arduino line protocol on a pty), so the real drivers run against them unchanged.
 Each simulator is a class ``Sim(model, options)`` with ``start()``, ``stop()`` and an
-``endpoint`` (bus channel or pty path) that drivers can look up through ``SimRig.endpoint``.
+``endpoint`` (bus channel or pty path), looked up through ``SimRig.endpoint``.
+
+Drivers know nothing of the simulator: the composition root rewrites every ``sim:<device>``
+option value into that device's endpoint (``resolve_options``) before it creates a driver, and
+hands the rig itself only to drivers that drive the model directly (``sim-arm``) as the typed
+resource ``SIM_RIG``.
 """
 
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
 from typing import Any, Protocol
 
 import pydantic
 import structlog
 
 from teleopd.core.errors import ConfigError
+from teleopd.core.keys import Key
 from teleopd.sim.model import RigModel, RigModelConfig
 
 log = structlog.get_logger(__name__, component="sim")
@@ -96,17 +103,51 @@ class SimRig:
         return self._devices[name]
 
     def endpoint(self, name: str) -> str:
-        """Bus channel or pty path of a running simulator (drivers resolve ``sim:<name>``)."""
+        """Bus channel or pty path of a running simulator (what ``sim:<name>`` resolves to)."""
         if name not in self._devices:
             raise ConfigError(f"no running simulator named {name!r}; running: "
                               + ", ".join(sorted(self._devices)))
         return self._devices[name].endpoint
 
 
+SIM_RIG: Key[SimRig] = Key("sim_rig", "teleopd.sim.rig.SimRig")
+"""The running simulated rig, for drivers that drive its model directly (``sim-arm``)."""
+
+SIM_PREFIX = "sim:"   # option values naming a simulated device: "sim:<device>"
+
+
 def resolve_endpoint(value: str, sim: SimRig | None) -> str:
     """Turn ``sim:<device>`` into the simulator's endpoint; other values pass through."""
-    if value.startswith("sim:"):
+    if value.startswith(SIM_PREFIX):
         if sim is None:
             raise ConfigError(f"{value!r} names a simulator but no [sim] rig is configured")
-        return sim.endpoint(value[4:])
+        return sim.endpoint(value[len(SIM_PREFIX):])
+    return value
+
+
+def resolve_options(options: dict[str, Any], sim: SimRig | None) -> dict[str, Any]:
+    """
+    A copy of a driver's options with every string value starting with ``sim:`` (at any depth
+    of nested tables and arrays) replaced by that simulator's endpoint; the composition root
+    calls it before creating the driver, so drivers only ever see real endpoints.
+
+    Raises:
+        ConfigError: a ``sim:`` value without a [sim] rig, or naming no running simulator
+            (the message names the option).
+    """
+    return {k: _resolve_value(v, sim, k) for k, v in options.items()}
+
+
+def _resolve_value(value: Any, sim: SimRig | None, path: str) -> Any:
+    if isinstance(value, str):
+        if not value.startswith(SIM_PREFIX):
+            return value
+        try:
+            return resolve_endpoint(value, sim)
+        except ConfigError as exc:
+            raise ConfigError(f"option {path} = {value!r}: {exc}") from exc
+    if isinstance(value, Mapping):
+        return {k: _resolve_value(v, sim, f"{path}.{k}") for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_resolve_value(v, sim, f"{path}[{i}]") for i, v in enumerate(value))
     return value

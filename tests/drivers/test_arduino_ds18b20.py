@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Callable, Coroutine, Iterator, Mapping, Sequence
 from typing import Any, TypeVar
 
 import numpy as np
@@ -19,20 +19,20 @@ import structlog
 
 from teleopd.drivers.arduino_ds18b20 import line
 from teleopd.drivers.arduino_ds18b20.driver import ArduinoDs18b20, ArduinoDs18b20Config
-from teleopd.drivers.base import DriverContext, HealthLevel
+from teleopd.drivers.base import HealthLevel, Lifecycle
 from teleopd.core.errors import DriverError
 from teleopd.core.messages import Temperature
 from teleopd.sim.devices.arduino import ArduinoSimulator
 from teleopd.sim.model import RigModel, RigModelConfig
-from teleopd.sim.rig import SimConfig, SimRig
+from teleopd.sim.rig import SimConfig, SimDeviceConfig, SimRig, resolve_options
 
 T = TypeVar("T")
 FAST = {"conversion_s": 0.1}
 FAST_DRIVER = {"conversion_stale_s": 0.5, "silence_timeout_s": 0.15, "startup_grace_s": 0.5}
 
 
-def run(coro: Awaitable[T]) -> T:
-    return asyncio.run(coro)  # type: ignore[arg-type]
+def run(coro: Coroutine[Any, Any, T]) -> T:
+    return asyncio.run(coro)
 
 
 @pytest.fixture
@@ -92,7 +92,7 @@ async def until_valid(drv: ArduinoDs18b20, timeout_s: float = 3.0) -> Temperatur
     raise AssertionError("no valid temperature")
 
 
-def events(logs: list[dict[str, Any]], name: str) -> list[dict[str, Any]]:
+def events(logs: Sequence[Mapping[str, Any]], name: str) -> list[Mapping[str, Any]]:
     return [e for e in logs if e["event"] == name]
 
 
@@ -147,13 +147,15 @@ class TestGoodPath:
         assert 0 == c["garbage"] + c["checksum"] + c["seq_gaps"]
 
     def test_simulated_rig_resolves_port(self, model: RigModel) -> None:
-        """port = "sim:arduino-ds18b20" opens the rig's pty."""
-        rig = SimRig(SimConfig(devices={"arduino-ds18b20": {  # type: ignore[dict-item]
-            "simulator": "arduino-ds18b20", "options": FAST}}))
+        """port = "sim:arduino-ds18b20", resolved by the root (resolve_options), opens the rig's
+        pty; the driver only sees the pty path."""
+        rig = SimRig(SimConfig(devices={"arduino-ds18b20": SimDeviceConfig(
+            simulator="arduino-ds18b20", options=FAST)}))
         rig.start()
         try:
-            drv = ArduinoDs18b20("thermo", ArduinoDs18b20Config(port="sim:arduino-ds18b20"),
-                                 DriverContext(sim=rig))
+            opts = resolve_options({"port": "sim:arduino-ds18b20"}, rig)
+            assert opts["port"] == rig.endpoint("arduino-ds18b20") and opts["port"].startswith("/")
+            drv = ArduinoDs18b20("thermo", ArduinoDs18b20Config.model_validate(opts))
 
             async def go() -> Temperature:
                 await up(drv)
@@ -165,6 +167,14 @@ class TestGoodPath:
             assert 24.0 == run(go()).celsius            # the rig model's default start
         finally:
             rig.stop()
+
+    def test_unresolved_sim_port_is_a_driver_error(self) -> None:
+        """A sim: port that reached the driver unresolved fails open() saying so (no I/O tried)."""
+        drv = ArduinoDs18b20("thermo", ArduinoDs18b20Config(port="sim:arduino-ds18b20"))
+        with pytest.raises(DriverError, match="port = 'sim:arduino-ds18b20' .*not resolved"):
+            run(drv.open())
+        assert drv.state is Lifecycle.FAILED
+        run(drv.close())
 
     def test_missing_port_is_a_driver_error(self) -> None:
         """A port that does not exist fails open() with a hint, not a raw SerialException."""

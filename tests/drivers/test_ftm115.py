@@ -9,7 +9,9 @@ from __future__ import annotations
 import asyncio
 import math
 import uuid
-from collections.abc import Awaitable, Callable, Iterator
+import time
+from collections.abc import Callable, Coroutine, Iterator
+from datetime import UTC, datetime
 from typing import Any, TypeVar
 
 import can
@@ -19,23 +21,24 @@ import structlog
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from teleopd.drivers.ftm115 import codec
-from teleopd.drivers.base import HealthLevel, Lifecycle
-from teleopd.drivers.ftm115.driver import Ftm115, Ftm115Config
 from teleopd.core.errors import DriverError
 from teleopd.core.messages import FtRaw
-from teleopd.sim.devices.ftm115 import Ftm115Simulator, gauge_response
+from teleopd.drivers.base import HealthLevel, Lifecycle
+from teleopd.drivers.ftm115 import codec
+from teleopd.drivers.ftm115.driver import FAULT_TX_FULL, Ftm115, Ftm115Config
+from teleopd.sim.devices.ftm115 import Corruption, Ftm115Simulator, gauge_response
 from teleopd.sim.ft_noise import DYNAMIC_STD, STATIC_STD, FtNoise
 from teleopd.sim.model import RigModel, RigModelConfig
-from teleopd.sim.rig import SimConfig, SimRig
+from teleopd.sim.rig import SimConfig, SimDeviceConfig, SimRig, resolve_options
+from tests.drivers.fault_bus import FullTxBus
 
 T = TypeVar("T")
 QUIET: dict[str, Any] = {"static_noise_std": [0.0] * 6, "dynamic_noise_std": [0.0] * 6,
                          "bias": [0.0] * 6}
 
 
-def run(coro: Awaitable[T]) -> T:
-    return asyncio.run(coro)  # type: ignore[arg-type]
+def run(coro: Coroutine[Any, Any, T]) -> T:
+    return asyncio.run(coro)
 
 
 @pytest.fixture
@@ -175,14 +178,15 @@ class TestConfigure:
         assert HealthLevel.ERROR == health.level
 
     def test_simulated_rig_resolves_channel(self, model: RigModel, channel: str) -> None:
-        """channel = "sim:ftm115" finds the rig's simulator, as the default simulated rig runs it."""
-        rig = SimRig(SimConfig(devices={"ftm115": {"simulator": "ftm115",   # type: ignore[dict-item]
-                                                   "options": {"channel": channel}}}))
+        """channel = "sim:ftm115", resolved by the root (resolve_options) as the default
+        simulated rig does, reaches the rig's simulator; the driver only sees the channel."""
+        rig = SimRig(SimConfig(devices={"ftm115": SimDeviceConfig(
+            simulator="ftm115", options={"channel": channel})}))
         rig.start()
         try:
-            from teleopd.drivers.base import DriverContext
-            drv = Ftm115("ft", Ftm115Config(interface="virtual", channel="sim:ftm115"),
-                         DriverContext(sim=rig))
+            opts = resolve_options({"interface": "virtual", "channel": "sim:ftm115"}, rig)
+            assert opts == {"interface": "virtual", "channel": channel}
+            drv = Ftm115("ft", Ftm115Config.model_validate(opts))
 
             async def go() -> list[FtRaw]:
                 await up(drv)
@@ -352,14 +356,14 @@ class TestFaults:
         ("swap", "out_of_order"),
         ("garbage", "decode_errors"),
     ])
-    def test_corrupted_reply(self, make: Any, model: RigModel, kind: str, counter: str) -> None:
+    def test_corrupted_reply(self, make: Any, model: RigModel, kind: Corruption, counter: str) -> None:
         """A damaged pair is counted and dropped: no exception, no wrong sample, then recovery."""
         sim, drv = make(QUIET)
 
         async def go() -> list[FtRaw]:
             await up(drv)
             await collect(drv, 3)
-            sim.corrupt_next(kind)  # type: ignore[arg-type]
+            sim.corrupt_next(kind)
             return await collect(drv, 10)
 
         with structlog.testing.capture_logs() as logs:
@@ -428,6 +432,55 @@ class TestHealth:
         assert drv.read() is None
 
 
+class TestNonBlockingPoll:
+    def test_defaults_are_the_real_rig(self) -> None:
+        """Defaults name the real rig's sensor bus (etc/teleopd.toml)."""
+        cfg = Ftm115Config()
+        assert (cfg.interface, cfg.channel, cfg.max_tx_failures) == ("socketcan", "can1", 5)
+
+    def test_full_tx_queue(self, make: Any) -> None:
+        """A refused poll never waits (timeout=0, well under 5 ms), is counted as tx_full and
+        logged at most once a second; the 5th consecutive refusal is "ft:tx_full" (ERROR); the
+        fault clears as soon as a poll goes out again."""
+        _, drv = make()
+        run(up(drv))
+        assert drv._bus is not None
+        bus = FullTxBus(drv._bus)
+        drv._bus = bus
+        bus.full = True
+        with structlog.testing.capture_logs() as logs:
+            durations = []
+            for i in range(5):
+                assert FAULT_TX_FULL not in drv.faults(), f"fault after {i} refusals"
+                t0 = time.perf_counter()
+                drv.poll()
+                durations.append(time.perf_counter() - t0)
+        assert max(durations) < 0.025, durations   # generous wall bound; the real check: timeout=0 below
+        assert set(bus.timeouts) == {0}
+        h = drv.health()
+        assert FAULT_TX_FULL in h.faults and FAULT_TX_FULL in drv.faults()
+        assert h.level is HealthLevel.ERROR
+        assert (h.counters["tx_full"], h.counters["polls"]) == (5, 0)
+        assert sum(e["event"] == "ft_tx_full" for e in logs) == 1
+        bus.full = False
+        drv.poll()
+        assert FAULT_TX_FULL not in drv.faults()
+        assert drv.health().counters["polls"] == 1
+
+    def test_a_sent_poll_resets_the_count(self, make: Any) -> None:
+        """Only consecutive refusals make the fault."""
+        _, drv = make()
+        run(up(drv))
+        assert drv._bus is not None
+        bus = FullTxBus(drv._bus)
+        drv._bus = bus
+        for full in (True,) * 4 + (False,) + (True,) * 4:
+            bus.full = full
+            drv.poll()
+        assert drv.health().counters["tx_full"] == 8
+        assert FAULT_TX_FULL not in drv.faults()
+
+
 class TestNoiseModel:
     def test_static_at_rest_dynamic_at_full_acceleration(self) -> None:
         """std is the static level at rest and reaches √(static² + dynamic²) at full acceleration."""
@@ -473,24 +526,24 @@ def warm_up_scenario(arc_points: int = 17) -> tuple[list[float], list[float], fl
     bench/bench_ft_devices.py.
     """
     compensation = pytest.importorskip("teleopd.pipeline.ft.compensation")
-    gravity_fit = pytest.importorskip("teleopd.pipeline.ft.gravity_fit")
+    gravity_fit = pytest.importorskip("teleopd.pipeline.ft.fit")
     ft_calibration = pytest.importorskip("teleopd.pipeline.ft.conversion")
     from teleopd.drivers.arduino_ds18b20.driver import ArduinoDs18b20, ArduinoDs18b20Config
-    from teleopd.drivers.base import DriverContext
     from teleopd.pipeline.kinematics.powerball import fk
 
     ch = f"test-ft-{uuid.uuid4().hex[:10]}"
     rig = SimRig(SimConfig(
         model=RigModelConfig(surface_enabled=False),
-        devices={"ft": {"simulator": "ftm115", "options": {"channel": ch}},  # type: ignore[dict-item]
-                 "thermo": {"simulator": "arduino-ds18b20",  # type: ignore[dict-item]
-                            "options": {"conversion_s": 0.1}}}))
+        devices={"ft": SimDeviceConfig(simulator="ftm115", options={"channel": ch}),
+                 "thermo": SimDeviceConfig(simulator="arduino-ds18b20",
+                                           options={"conversion_s": 0.1})}))
     rig.start()
-    ctx = DriverContext(sim=rig)
-    ft = Ftm115("ft", Ftm115Config(interface="virtual", channel="sim:ft"), ctx)
+    # built as the composition root builds them: sim:<device> resolved before the driver
+    ft = Ftm115("ft", Ftm115Config.model_validate(
+        resolve_options({"interface": "virtual", "channel": "sim:ft"}, rig)))
     # The simulated warm-up is compressed from hours into a step: widen the plausibility rate.
-    thermo = ArduinoDs18b20("thermo", ArduinoDs18b20Config(
-        port="sim:thermo", max_rate_c_per_s=1000.0, conversion_stale_s=0.5), ctx)
+    thermo = ArduinoDs18b20("thermo", ArduinoDs18b20Config.model_validate(resolve_options(
+        {"port": "sim:thermo", "max_rate_c_per_s": 1000.0, "conversion_stale_s": 0.5}, rig)))
     model = rig.model
     q0 = np.array(model.cfg.initial_q)
     arc_q5 = np.linspace(-2.4, 2.4, arc_points)
@@ -530,7 +583,8 @@ def warm_up_scenario(arc_points: int = 17) -> tuple[list[float], list[float], fl
         model.set_temperature_offset(0.0)
         t_cal = await temperature()
         samples, rots = await arc(conv)
-        cal = gravity_fit.fit_arc(samples, temperature_c=t_cal, rotations=rots, tool="sim")
+        cal = gravity_fit.fit_arc(samples, temperature_c=t_cal, rotations=rots, tool="sim",
+                                  created_at=datetime.now(UTC))
         cal = cal.model_copy(update={"thermal": thermal})
         with_model = compensation.Compensation(cal)
         without = compensation.Compensation(cal, compensation.CompensationConfig(thermal=False))

@@ -1,7 +1,12 @@
 """
 The real PowerballSmp driver against the wire-level Powerball simulator on a python-can virtual
 bus (one unique channel per test): start-up, state decoding, MOVE_VEL, stops, fault injection,
-and the simulator's trip check (live when the limiter is bypassed).
+the simulator's trip check (live when the limiter is bypassed), and non-blocking sends on a
+full TX queue (``FullTxBus`` wrapped around the driver's bus).
+
+The driver latches no stop of its own: a fault brakes the arm once, at once; later commands
+are the control cycle's to decide (it commands STOP until reset + enable), so tests that model
+the control cycle send STOP once a fault is reported.
 """
 
 from __future__ import annotations
@@ -10,7 +15,7 @@ import asyncio
 import math
 import time
 import uuid
-from collections.abc import AsyncIterator, Callable, Coroutine
+from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -18,24 +23,26 @@ import can
 import pytest
 from structlog.testing import capture_logs
 
-from teleopd.drivers.powerball_smp import codec as smp
-from teleopd.drivers.base import HealthLevel, Lifecycle
-from teleopd.drivers.powerball_smp.driver import PowerballSmp, PowerballSmpConfig
 from teleopd.core.errors import DriverError
-from teleopd.core.messages import CommandMode, JointCommand
+from teleopd.core.messages import CommandMode, JointCommand, Vec6
+from teleopd.drivers.base import HealthLevel, Lifecycle
+from teleopd.drivers.powerball_smp import codec as smp
+from teleopd.drivers.powerball_smp.driver import FAULT_TX_FULL, PowerballSmp, PowerballSmpConfig
 from teleopd.pipeline.control.joint_control import ControlConfig, JointController
 from teleopd.sim.devices.powerball_smp import PowerballSimulator
 from teleopd.sim.model import RigModel
+from tests.drivers.fault_bus import FullTxBus
 
-ZERO = (0.0,) * 6
+ZERO: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def run(coro_fn: Callable[[], Coroutine[Any, Any, None]]) -> None:
     asyncio.run(coro_fn())
 
 
-def _cmd(v: tuple[float, ...], mode: CommandMode = CommandMode.VELOCITY) -> JointCommand:
-    return JointCommand(t_ns=time.monotonic_ns(), seq=0, velocity=v, mode=mode)  # type: ignore[arg-type]
+def _cmd(v: Sequence[float], mode: CommandMode = CommandMode.VELOCITY) -> JointCommand:
+    return JointCommand(t_ns=time.monotonic_ns(), seq=0, velocity=(v[0], v[1], v[2], v[3], v[4], v[5]),
+                        mode=mode)
 
 
 @asynccontextmanager
@@ -46,7 +53,8 @@ async def rig(sim_options: dict[str, Any] | None = None, start: bool = True,
     model = RigModel()
     sim = PowerballSimulator(model, {"channel": channel, **(sim_options or {})})
     sim.start()
-    drv = PowerballSmp("arm", PowerballSmpConfig(channel=channel, quiet_s=0.02, **driver_options))
+    drv = PowerballSmp("arm", PowerballSmpConfig(interface="virtual", channel=channel, quiet_s=0.02,
+                                                 **driver_options))
     try:
         if start:
             await drv.open()
@@ -89,7 +97,8 @@ class TestStartup:
     def test_no_arm_on_the_bus_fails_with_a_clear_error(self) -> None:
         """Without nodes, open() fails naming the joint and what to check."""
         async def body() -> None:
-            drv = PowerballSmp("arm", PowerballSmpConfig(channel=f"empty-{uuid.uuid4().hex}",
+            drv = PowerballSmp("arm", PowerballSmpConfig(interface="virtual",
+                                                         channel=f"empty-{uuid.uuid4().hex}",
                                                          quiet_s=0.01, reply_timeout_s=0.05))
             with pytest.raises(DriverError, match=r"joint1 \(node 3\) did not answer"):
                 await drv.open()
@@ -132,7 +141,9 @@ class TestMotion:
         """A small MOVE_VEL moves the model; the returned command is the mdeg/s on the wire."""
         async def body() -> None:
             async with rig() as (drv, sim, model):
-                q0 = drv.read_state().position  # type: ignore[union-attr]
+                s0 = drv.read_state()
+                assert s0 is not None
+                q0 = s0.position
                 v = (0.01, -0.01, 0.005, 0.0, 0.0, 0.0)
                 sent = drv.write_command(_cmd(v))
                 assert sent.mode is CommandMode.VELOCITY
@@ -165,6 +176,11 @@ class TestMotion:
                 await _spin(drv, 0.05)
                 assert set(sim.node_errors().values()) == {"FAST_STOP"}
                 assert "joint1:FAST_STOP" in drv.health().faults
+                # with faults reported, a STOP (what the control cycle sends in FAULT) still
+                # puts CMD_STOP on the wire for every node
+                tx = drv.health().counters["frames_tx"]
+                assert CommandMode.STOP == drv.write_command(_cmd(ZERO, CommandMode.STOP)).mode
+                assert drv.health().counters["frames_tx"] == tx + 6
                 drv.reset_faults()
                 await _spin(drv, 0.05)
                 assert set(sim.node_errors().values()) == {"NO_ERROR"}
@@ -183,7 +199,7 @@ class TestMotion:
     def test_stop_motion_never_raises(self) -> None:
         """stop_motion() works before open and after close."""
         async def body() -> None:
-            drv = PowerballSmp("arm", PowerballSmpConfig(channel="nowhere"))
+            drv = PowerballSmp("arm", PowerballSmpConfig(interface="virtual", channel="nowhere"))
             drv.stop_motion()
             async with rig() as (d2, _s, _m):
                 pass
@@ -227,8 +243,14 @@ class TestTrips:
                            for e in logs)
                 s = drv.read_state()
                 assert s is not None and s.brakes_on and "joint1:CURRENT" in s.faults
-                out = drv.write_command(_cmd((0.01,) * 6))
+                # the control cycle's STOP reaches the nodes; the driver refuses nothing itself
+                tx = drv.health().counters["frames_tx"]
+                out = drv.write_command(_cmd(ZERO, CommandMode.STOP))
                 assert (ZERO, CommandMode.STOP) == (out.velocity, out.mode)
+                assert drv.health().counters["frames_tx"] == tx + 6
+                out = drv.write_command(_cmd(ZERO))
+                assert out.mode is CommandMode.VELOCITY
+                assert drv.health().counters["frames_tx"] == tx + 12
         run(body)
 
     def test_too_fast_frame_trips(self) -> None:
@@ -253,7 +275,8 @@ class TestFaults:
     ])
     def test_fault_stops_the_arm_with_a_named_fault(self, inject: Callable[[PowerballSimulator], None],
                                                     fault: str) -> None:
-        """Killed node, silent node, error frame, bus error: arm braked, fault named and logged."""
+        """Killed node, silent node, error frame, bus error: the driver brakes every joint the
+        moment it sees the fault (no further command needed), names it and logs it once."""
         async def body() -> None:
             async with rig() as (drv, sim, model):
                 await _spin(drv, 0.1, (0.012,) * 6)
@@ -261,25 +284,39 @@ class TestFaults:
                 assert min(qd) > 0.01 and sim.trips == 0
                 with capture_logs() as logs:
                     inject(sim)
-                    await _spin(drv, 0.15, (0.012,) * 6)
+                    end = time.monotonic() + 0.15
+                    while fault not in drv.faults and time.monotonic() < end:
+                        drv.read_state()             # velocity keeps flowing until the fault
+                        if fault not in drv.faults:
+                            drv.write_command(_cmd((0.012,) * 6))
+                        await asyncio.sleep(0.004)
+                    stops = drv.health().counters["stops"]
+                    await _spin(drv, 0.05)           # no command at all: only the driver's stop
                 h = drv.health()
                 assert fault in h.faults and h.level is HealthLevel.ERROR
-                assert any(e.get("fault") == fault for e in logs)
+                assert stops >= 1 and h.counters["stops"] == stops, "stopped once, at once"
+                assert sum(e.get("fault") == fault for e in logs) == 1
                 _, qd = model.joint_state()
                 assert max(abs(x) for x in qd) == 0.0, "every joint stopped"
         run(body)
 
     def test_bus_exception_is_a_named_fault(self) -> None:
-        """A send failing with a CanError (bus gone) latches "bus:error" without raising."""
+        """The bus gone under the driver: receive failures latch "bus:error", refused sends
+        count and become "arm:tx_full"; nothing raises."""
         async def body() -> None:
             async with rig() as (drv, _sim, _m):
                 assert drv._bus is not None
                 drv._bus.shutdown()          # the interface disappears under the driver
-                out = drv.write_command(_cmd((0.01,) * 6))
-                drv.read_state()
-                out = drv.write_command(_cmd((0.01,) * 6))
-                assert "bus:error" in drv.health().faults
-                assert out.mode is CommandMode.STOP
+                drv.write_command(_cmd((0.01,) * 6))
+                assert drv.faults == ()       # six refused sends: not yet a fault
+                drv.read_state()              # receive fails: bus:error, brake (refused too)
+                h = drv.health()
+                assert "bus:error" in h.faults and FAULT_TX_FULL in h.faults
+                assert h.counters["tx_full"] == 12 and h.counters["send_errors"] == 12
+                tx = h.counters["frames_tx"]
+                drv.write_command(_cmd((0.01,) * 6))
+                c = drv.health().counters
+                assert (c["tx_full"], c["frames_tx"]) == (18, tx)
         run(body)
 
     def test_reset_faults_acknowledges_and_motion_resumes(self) -> None:
@@ -311,3 +348,86 @@ class TestFaults:
                 assert drv.read_state() is not None
         run(body)
 
+
+
+def _wrap_bus(drv: PowerballSmp) -> FullTxBus:
+    """Put the fault injector between the started driver and its virtual bus."""
+    assert drv._bus is not None
+    bus = FullTxBus(drv._bus)
+    drv._bus = bus
+    return bus
+
+
+class TestNonBlockingSends:
+    def test_defaults_are_the_real_rig(self) -> None:
+        """Defaults name the real rig's bus (etc/teleopd.toml), never a simulator alias."""
+        cfg = PowerballSmpConfig()
+        assert (cfg.interface, cfg.channel, cfg.max_tx_failures) == ("socketcan", "can0", 12)
+
+    def test_full_tx_queue_never_blocks_a_tick(self) -> None:
+        """Every per-tick send uses timeout=0: a tick returns without waiting even when all
+        six sends are refused (the old 5 ms send timeout took 30 ms here; the bound is generous)."""
+        async def body() -> None:
+            async with rig() as (drv, _sim, _m):
+                bus = _wrap_bus(drv)
+                bus.full = True
+                durations = []
+                for call in (lambda: drv.write_command(_cmd(ZERO)),
+                             lambda: drv.write_command(_cmd(ZERO, CommandMode.STOP)),
+                             lambda: drv.write_command(_cmd(ZERO, CommandMode.FAST_STOP)),
+                             drv.stop_motion, drv.reset_faults, drv.read_state):
+                    t0 = time.perf_counter()
+                    call()
+                    durations.append(time.perf_counter() - t0)
+                assert max(durations) < 0.025, durations   # generous: the old code took >= 30 ms
+                assert bus.refused >= 24 and set(bus.timeouts) == {0}
+        run(body)
+
+    def test_refused_sends_counted_then_a_named_fault(self) -> None:
+        """Refused sends are counted (tx_full) and logged at most once a second; the 12th
+        consecutive one raises "arm:tx_full" (ERROR health, in the joint state's faults)."""
+        async def body() -> None:
+            async with rig() as (drv, _sim, _m):
+                bus = _wrap_bus(drv)
+                bus.full = True
+                with capture_logs() as logs:
+                    out = drv.write_command(_cmd(ZERO))          # 6 refused
+                    h = drv.health()
+                    assert h.counters["tx_full"] == 6 and h.faults == ()
+                    assert h.level is HealthLevel.WARN and "6 consecutive" in h.message
+                    assert out.mode is CommandMode.VELOCITY
+                    out = drv.write_command(_cmd(ZERO))          # 12th refused: the fault
+                h = drv.health()
+                assert FAULT_TX_FULL in h.faults and h.level is HealthLevel.ERROR
+                assert out.mode is CommandMode.STOP            # no MOVE_VEL after the fault
+                assert h.counters["tx_full"] >= 12
+                assert sum(e["event"] == "arm_tx_full" for e in logs) == 1
+                assert sum(e["event"] == "arm_fault" for e in logs) == 1
+                s = drv.read_state()
+                assert s is not None and FAULT_TX_FULL in s.faults
+        run(body)
+
+    def test_successful_send_resets_the_count_and_reset_clears_the_fault(self) -> None:
+        """Only consecutive refusals count; the fault stays until reset_faults()."""
+        async def body() -> None:
+            async with rig() as (drv, _sim, _m):
+                bus = _wrap_bus(drv)
+                for full in (True, False, True, False):          # 6 refused, 6 sent, ...
+                    bus.full = full
+                    drv.write_command(_cmd(ZERO))
+                h = drv.health()
+                assert h.counters["tx_full"] == 12 and h.faults == ()
+                assert h.level is HealthLevel.OK
+                bus.full = True
+                drv.write_command(_cmd(ZERO))
+                drv.write_command(_cmd(ZERO))
+                assert FAULT_TX_FULL in drv.faults
+                bus.full = False
+                drv.write_command(_cmd(ZERO))                   # sends work again ...
+                assert FAULT_TX_FULL in drv.faults              # ... the fault stays
+                drv.reset_faults()
+                assert drv.faults == ()
+                await _spin(drv, 0.03)
+                assert drv.health().faults == ()
+                assert drv.write_command(_cmd((0.004,) * 6)).mode is CommandMode.VELOCITY
+        run(body)

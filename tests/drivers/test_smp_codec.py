@@ -63,7 +63,8 @@ class TestStateReply:
         asm = smp.StateAssembler()
         asm.feed(a1)
         asm.feed(a2)
-        assert 100 == asm.feed(b2).pos_mdeg  # type: ignore[union-attr]
+        sample = asm.feed(b2)
+        assert sample is not None and 100 == sample.pos_mdeg
         assert 1 == asm.orphans
 
     @pytest.mark.parametrize("data", [b"", b"\x01", bytes([7, 0x84, 0x95, 1, 2]),

@@ -11,7 +11,9 @@ from typing import Any
 import msgspec
 import pytest
 
+from teleopd.core.keys import Resources
 from teleopd.drivers.base import DriverContext, HealthLevel
+from teleopd.drivers.resources import ZENOH_PREFIX, ZENOH_SESSION
 from teleopd.drivers.zenoh_master.driver import FAULT_ABSENT, FAULT_STALE, ZenohMaster, ZenohMasterConfig
 from teleopd.core.errors import DriverError
 from teleopd.core.messages import Feedback
@@ -235,10 +237,14 @@ class TestFeedback:
 class TestSession:
     def test_shared_session_is_used_and_not_closed(
             self, pair: tuple[ZenohConfig, ZenohConfig]) -> None:
-        """With the daemon's session in context.extras the driver uses it and leaves it open."""
+        """With the daemon's session among the context's resources (ZENOH_SESSION, with its
+        ZENOH_PREFIX) the driver uses it and leaves it open."""
         s = open_session(pair[0])
         try:
-            ctx = DriverContext(extras={"zenoh_session": s, "zenoh_prefix": PREFIX})
+            resources = Resources()
+            resources[ZENOH_SESSION] = s
+            resources[ZENOH_PREFIX] = PREFIX
+            ctx = DriverContext(resources=resources)
             d = ZenohMaster("master", ZenohMasterConfig(heartbeat_timeout_s=0.5), ctx)
             asyncio.run(_bring_up(d))
             op = SimulatedOperator(pair[1], start_delay_s=0.0)

@@ -4,6 +4,9 @@
 A template for plugin authors: one module with the options model (``Config``) beside the
 driver class, one entry-point line in pyproject.toml; the daemon finds it by name.
 Useful on a rig whose sensor has no thermistor: thermal compensation then uses this value.
+
+Shared resources (the daemon's zenoh session, …) arrive typed in ``self.context.resources``
+(``teleopd.core.keys``); device endpoints arrive as real paths or channels.
 """
 
 from __future__ import annotations
@@ -13,9 +16,9 @@ from typing import ClassVar
 
 import pydantic
 
-from teleopd.drivers.base import DriverConfig, Health
-from teleopd.drivers.contracts.thermometer import ThermometerDriver
 from teleopd.core.messages import Temperature
+from teleopd.drivers.base import DriverConfig, DriverContext, Health
+from teleopd.drivers.contracts.thermometer import ThermometerDriver
 
 
 class FixedThermometerConfig(DriverConfig):
@@ -25,16 +28,17 @@ class FixedThermometerConfig(DriverConfig):
 class FixedThermometer(ThermometerDriver):
     Config: ClassVar[type[DriverConfig]] = FixedThermometerConfig
 
-    def __init__(self, *args: object, **kwargs: object) -> None:
-        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+    def __init__(self, name: str, config: DriverConfig, context: DriverContext | None = None) -> None:
+        super().__init__(name, config, context)
+        assert isinstance(config, FixedThermometerConfig)
+        self.cfg = config
         self._seq = 0
 
     def _read(self) -> Temperature | None:
         if not self.active:
             return None
         self._seq += 1
-        return Temperature(t_ns=time.monotonic_ns(), seq=self._seq,
-                           celsius=self.config.celsius)  # type: ignore[attr-defined]
+        return Temperature(t_ns=time.monotonic_ns(), seq=self._seq, celsius=self.cfg.celsius)
 
     def _health(self) -> Health:
-        return Health(message=f"fixed at {self.config.celsius} °C")  # type: ignore[attr-defined]
+        return Health(message=f"fixed at {self.cfg.celsius} °C")

@@ -29,7 +29,6 @@ from teleopd.drivers.base import DriverConfig, DriverContext, Health, HealthLeve
 from teleopd.drivers.contracts.thermometer import ThermometerDriver
 from teleopd.core.errors import DriverError
 from teleopd.core.messages import Temperature
-from teleopd.sim.rig import resolve_endpoint
 
 _log = structlog.get_logger(__name__)
 
@@ -37,7 +36,7 @@ _log = structlog.get_logger(__name__)
 class ArduinoDs18b20Config(DriverConfig):
     """Options of the Arduino DS18B20 link (seconds, °C)."""
 
-    port: str = "/dev/ttyACM0"          # serial device, or "sim:arduino-ds18b20"
+    port: str = "/dev/ttyACM0"          # serial device (a /dev/serial/by-id/... path is better)
     baudrate: int = pydantic.Field(115_200, gt=0)
     line_period_s: float = pydantic.Field(0.01, gt=0, le=1.0)    # the sketch's 100 Hz lines
     hold_last_good_s: float = pydantic.Field(5.0, ge=0, le=600)   # then valid=False
@@ -96,7 +95,7 @@ class ArduinoDs18b20(ThermometerDriver):
 
     # -- lifecycle -------------------------------------------------------------------------
     async def _open(self) -> None:
-        self._port = resolve_endpoint(self.config.port, self.context.sim)
+        self._port = self._endpoint("port", self.config.port)
         try:
             self._ser = self._open_port()
             self._ser.reset_input_buffer()      # lines queued before we opened are stale

@@ -1,16 +1,19 @@
 """
 Arm contract: joint state in, joint velocity commands out (radians, SI).
+
+Stopping is latched in one place only, the control cycle (state machine FAULT / disabled: it
+commands STOP until ``teleopctl reset`` + ``enable``).  An arm driver latches no stop of its
+own: ``write_command`` always forwards to the device hook, and ``stop_motion`` brakes at once
+without refusing later commands.
 """
 
 from __future__ import annotations
 
 from abc import abstractmethod
-from typing import Any, ClassVar
+from typing import ClassVar
 
+from teleopd.core.messages import JointCommand, JointState, Vec6
 from teleopd.drivers.base import Driver
-from teleopd.core.messages import CommandMode, JointCommand, JointState, Vec6
-
-_ZERO6: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 class ArmDriver(Driver):
@@ -18,24 +21,17 @@ class ArmDriver(Driver):
 
     kind: ClassVar[str] = "arm"
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self._motion_stopped = False
-
     def read_state(self) -> JointState | None:
         """Newest joint state (non-blocking); None until the first one arrives."""
         return self._read_state()
 
     def write_command(self, cmd: JointCommand) -> JointCommand:
         """
-        Send a velocity command; returns what was actually sent (zeros when not active).
+        Send a command (non-blocking); returns what was actually sent.
 
-        After ``stop_motion`` nothing moves until ``resume_motion`` (operator enable): the
-        returned STOP makes the controller restart its limiter from zero, so the next motion
-        ramps up from standstill instead of continuing a velocity the braked arm no longer has.
+        When the driver is not active nothing is sent and a zero STOP comes back, so the
+        controller restarts its limiter from standstill.  Mode STOP / FAST_STOP brakes the arm.
         """
-        if self._motion_stopped:
-            return JointCommand(t_ns=cmd.t_ns, seq=cmd.seq, velocity=_ZERO6, mode=CommandMode.STOP)
         return self._write_command(cmd)
 
     def joint_limits(self) -> tuple[Vec6, Vec6, Vec6, Vec6] | None:
@@ -43,17 +39,18 @@ class ArmDriver(Driver):
         return None
 
     def stop_motion(self) -> None:
-        """Immediate, synchronous stop (safe-state path; must not raise); latched."""
-        self._motion_stopped = True
-        self._stop_motion()
+        """
+        Immediate, synchronous stop (brakes on) for the safe-state path; never raises.
 
-    def resume_motion(self) -> None:
-        """Clear the stop latch (operator enable); the next command starts from standstill."""
-        self._motion_stopped = False
-
-    @property
-    def motion_stopped(self) -> bool:
-        return self._motion_stopped
+        Latches nothing: the control cycle keeps commanding STOP for as long as it must.
+        """
+        try:
+            self._stop_motion()
+        except Exception as exc:  # noqa: BLE001 - the safe-state path must not raise
+            try:
+                self.log.error("stop_motion_failed", error=repr(exc))
+            except Exception:  # noqa: BLE001 - not even a broken logger may raise here
+                pass
 
     def reset_faults(self) -> None:
         """Acknowledge recoverable drive faults (operator action)."""

@@ -10,12 +10,21 @@ newest sample whose two reply frames matched).
 Bad input never raises out of ``poll``/``read``: malformed or unpaired frames, CAN error frames,
 send failures, missing replies and saturated gauges are counted, logged (first one at once, then
 at most once per second with the count) and surfaced as named faults in ``health()``.
+
+Nothing in a tick waits: the poll is sent with ``timeout=0``.  A poll the interface refuses (TX
+queue full: any ``can.CanError``, ``OSError`` ENOBUFS/EAGAIN) is counted as ``tx_full``;
+``max_tx_failures`` consecutive refusals are the fault ``ft:tx_full``, which clears as soon as a
+poll goes out again (like ``ft:silent`` clears with the next sample).
+
+The channel is a real endpoint: the daemon resolves the simulated rig's ``sim:<device>`` names
+before building the driver.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import errno
 import math
 import time
 from typing import Any, ClassVar
@@ -31,16 +40,18 @@ from teleopd.drivers.base import DriverConfig, DriverContext, Health, HealthLeve
 from teleopd.drivers.contracts.ft import ForceTorqueDriver
 from teleopd.core.errors import DriverError
 from teleopd.core.messages import FtRaw
-from teleopd.sim.rig import resolve_endpoint
 
 _log = structlog.get_logger(__name__)
+
+FAULT_TX_FULL = "ft:tx_full"
+_TX_FULL_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK})
 
 
 class Ftm115Config(DriverConfig):
     """Options of the FTM115 driver (units in the names; defaults from CRF, protocols.md §5)."""
 
     interface: str = "socketcan"        # python-can interface; "virtual" for the simulated rig
-    channel: str = "can1"               # bus channel, or "sim:ftm115" for the simulator
+    channel: str = "can1"               # bus channel (can1, PCAN_USBBUS2, a virtual channel)
     bitrate: int = pydantic.Field(250_000, gt=0)  # CRF runs the sensor bus at 250 kbit/s
     base_id: int = pydantic.Field(0x20, ge=0, le=codec.BASE_ID_MAX)  # IDs 0x200..0x20F
     calibration_index: int = pydantic.Field(0, ge=0, le=15)  # CRF: only slot 0 works
@@ -53,11 +64,12 @@ class Ftm115Config(DriverConfig):
     stale_after_s: float = pydantic.Field(0.05, gt=0, le=5.0)      # no sample: "ft:silent"
     error_hold_s: float = pydantic.Field(1.0, ge=0)  # a bus error frame stays a fault this long
     rx_queue_size: int = pydantic.Field(512, ge=16)  # virtual bus only: bounded receive queue
+    max_tx_failures: int = pydantic.Field(5, ge=1)   # consecutive refused polls -> "ft:tx_full"
 
 
 _COUNTERS = ("polls", "samples", "timeouts", "decode_errors", "error_frames", "saturations",
              "incomplete", "out_of_order", "foreign_frames", "send_errors", "recv_errors",
-             "unread_overwritten", "status_errors")
+             "unread_overwritten", "status_errors", "tx_full")
 
 
 class Ftm115(ForceTorqueDriver):
@@ -89,11 +101,12 @@ class Ftm115(ForceTorqueDriver):
         self._last_error_frame_ns: int | None = None
         self._last_status = 0
         self._last_saturated = False
+        self._tx_fail_streak = 0           # consecutive polls the interface refused
 
     # -- lifecycle -------------------------------------------------------------------------
     async def _open(self) -> None:
         cfg = self.config
-        channel = resolve_endpoint(cfg.channel, self.context.sim)
+        channel = self._endpoint("channel", cfg.channel)
         kwargs: dict[str, Any] = {"interface": cfg.interface, "channel": channel,
                                   "bitrate": cfg.bitrate, "receive_own_messages": False}
         if cfg.interface == "virtual":
@@ -225,9 +238,12 @@ class Ftm115(ForceTorqueDriver):
         now = time.monotonic_ns()
         self._expire(now)
         if self._send(self._id_sg, b""):
+            self._tx_fail_streak = 0
             self.counters["polls"] += 1
             self._outstanding.append(now)
             self._last_poll_ns = now
+        else:
+            self._tx_fail_streak += 1
 
     def _read(self) -> FtRaw | None:
         bus = self._bus
@@ -323,7 +339,12 @@ class Ftm115(ForceTorqueDriver):
             bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False),
                      timeout=0.0)
         except (can.CanError, OSError) as exc:
-            self._bad("send_errors", "can_send_failed", can_id=arbitration_id, error=str(exc))
+            if isinstance(exc, can.CanError) or exc.errno in _TX_FULL_ERRNOS:
+                self.counters["send_errors"] += 1
+                self._bad("tx_full", "ft_tx_full", can_id=arbitration_id, error=str(exc),
+                          consecutive=self._tx_fail_streak + 1)
+            else:
+                self._bad("send_errors", "can_send_failed", can_id=arbitration_id, error=str(exc))
             return False
         return True
 
@@ -348,13 +369,18 @@ class Ftm115(ForceTorqueDriver):
 
     # -- health --------------------------------------------------------------------------------
     def faults(self) -> tuple[str, ...]:
-        """Named faults now: ``ft:silent``, ``ft:saturated``, ``ft:status:<bit>``, ``bus:error_frame``."""
+        """
+        Named faults now: ``ft:silent``, ``ft:saturated``, ``ft:status:<bit>``, ``ft:tx_full``,
+        ``bus:error_frame``.
+        """
         now = time.monotonic_ns()
         out: list[str] = []
         stale_ns = int(self.config.stale_after_s * 1e9)
         polling = self._last_poll_ns and now - self._last_poll_ns < 10 * stale_ns
         if polling and now - self._last_sample_ns > stale_ns:
             out.append("ft:silent")
+        if self._tx_fail_streak >= self.config.max_tx_failures:
+            out.append(FAULT_TX_FULL)
         if self._last_saturated:
             out.append("ft:saturated")
         status = self._last_status & ~int(codec.Status.WATCHDOG_RESET)
@@ -367,7 +393,8 @@ class Ftm115(ForceTorqueDriver):
     def _health(self) -> Health:
         faults = self.faults()
         counters = dict(self.counters)
-        if any(f in ("ft:silent", "ft:saturated") or f.startswith("ft:status:") for f in faults):
+        if any(f in ("ft:silent", "ft:saturated", FAULT_TX_FULL) or f.startswith("ft:status:")
+               for f in faults):
             level = HealthLevel.ERROR
         elif faults:
             level = HealthLevel.WARN

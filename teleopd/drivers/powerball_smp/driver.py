@@ -2,37 +2,50 @@
 SCHUNK Powerball LWA 4P over the SCHUNK Motion Protocol (SMP) on CAN, through python-can.
 
 Wire format in ``smp_codec``; this module owns the bus, the start-up sequence (protocols.md
-§3.8), fault latching and the conversion mdeg <-> rad at the edge.  Any python-can interface
-works unchanged (``socketcan``, ``pcan``, ``virtual``; ``channel = "sim:powerball-smp"`` for the
-simulated rig).  Receiving never blocks: ``read_state`` drains the bus with ``recv(timeout=0)``
-(works on every interface, including ``virtual`` which has no fileno).
+§3.8), fault reporting and the conversion mdeg <-> rad at the edge.  Any python-can interface
+works unchanged (``socketcan``, ``pcan``, ``virtual``); the channel is a real endpoint (the
+daemon resolves the simulated rig's ``sim:<device>`` names before building the driver).
 
-Faults are latched, named (``"joint3:TOO_FAST"``, ``"joint2:silent"``, ``"bus:error_frame"``,
-``"bus:error"``; joints numbered 1..6 = J1..J6 = nodes 3..8), logged once and reported by
-``health()``; the first fault sends CMD_STOP (brake) to every node, and until
-``reset_faults()`` every ``write_command`` sends nothing but returns a zero STOP command.
+Nothing in a tick waits: ``read_state`` drains the bus with ``recv(timeout=0)`` (works on every
+interface, including ``virtual`` which has no fileno) and every per-tick send (MOVE_VEL, stops,
+CMD_ACK) uses ``send(timeout=0)``.  A send refused because the TX queue is full is counted
+(``tx_full``), logged at most once a second, and ``max_tx_failures`` consecutive failures raise
+the fault ``"arm:tx_full"``; a successful send resets the count.
+
+Faults are latched until ``reset_faults()``, named (``"joint3:TOO_FAST"``, ``"joint2:silent"``,
+``"bus:error_frame"``, ``"bus:error"``, ``"arm:tx_full"``; joints numbered 1..6 = J1..J6 =
+nodes 3..8), logged once and reported in every ``JointState.faults`` and by ``health()``.  A new
+fault sends CMD_STOP (brake) to every node at once, once (not again while the arm is braked).
+The driver refuses no later command because of it: the control cycle owns the stop latch and
+commands STOP until ``teleopctl reset`` + ``enable``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import errno
 import math
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from typing import ClassVar
 
 import can
 import pydantic
 
-from teleopd.drivers.powerball_smp import codec as smp
-from teleopd.drivers.contracts.arm import ArmDriver
-from teleopd.drivers.base import DriverConfig, DriverContext, Health, HealthLevel
-from teleopd.drivers.powerball_smp.codec import Cmd, ConfigParam, StateBit
 from teleopd.core.errors import DriverError
 from teleopd.core.messages import CommandMode, JointCommand, JointState, Vec6
-from teleopd.sim.rig import resolve_endpoint
+from teleopd.drivers._throttle import Throttle
+from teleopd.drivers.base import DriverConfig, DriverContext, Health, HealthLevel
+from teleopd.drivers.contracts.arm import ArmDriver
+from teleopd.drivers.powerball_smp import codec as smp
+from teleopd.drivers.powerball_smp.codec import Cmd, ConfigParam, StateBit
 
 _ZERO6: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+FAULT_TX_FULL = "arm:tx_full"
+_LIFECYCLE_SEND_TIMEOUT_S = 0.005   # start-up/shutdown requests only (async, not in a tick)
+_TX_FULL_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK})
 
 
 _IMPLAUSIBLE_POS_RAD = 0.2   # beyond the soft limits by more than this: a corrupt sample
@@ -44,8 +57,8 @@ _MAX_ACC_RAD_S2 = 500.0          # and its acceleration: float bits read as mdeg
 class PowerballSmpConfig(DriverConfig):
     """Options of the ``powerball-smp`` driver (``[arm.options]``)."""
 
-    interface: str = "virtual"                 # python-can interface: socketcan, pcan, virtual …
-    channel: str = "sim:powerball-smp"         # can0 / PCAN_USBBUS1 / sim:<device>
+    interface: str = "socketcan"               # python-can interface: socketcan, pcan, virtual …
+    channel: str = "can0"                      # can0 / PCAN_USBBUS1 / a virtual channel name
     bitrate: int = pydantic.Field(1_000_000, gt=0)   # CRF runs the LWA 4P bus at 1 Mbit/s
     node_ids: tuple[int, int, int, int, int, int] = (3, 4, 5, 6, 7, 8)   # J1..J6
     state_period_ms: int = pydantic.Field(3, ge=1, le=100)   # CRF broadcasts every 3 ms
@@ -60,6 +73,8 @@ class PowerballSmpConfig(DriverConfig):
     target_vel_fraction: float = pydantic.Field(0.8, gt=0, le=1)  # SET_TARGET_VEL/ACC (CRF 80 %)
     target_cur_fraction: float = pydantic.Field(0.4, gt=0, le=1)  # SET_TARGET_CUR (CRF 40 %)
     max_frames_per_read: int = pydantic.Field(512, ge=16)
+    max_tx_failures: int = pydantic.Field(12, ge=1)   # consecutive failed per-tick sends (two
+    #                                                   ticks of six joints) -> "arm:tx_full"
 
     @pydantic.field_validator("node_ids")
     @classmethod
@@ -99,7 +114,10 @@ class PowerballSmp(ArmDriver):
         self._by_node = {j.node_id: j for j in self._joints}
         self._replies: dict[int, deque[bytes]] = {n: deque(maxlen=32) for n in config.node_ids}
         self._faults: dict[str, str] = {}
-        self._stopped_for_fault = False
+        self._braked = False      # CMD_STOP reached every node and no MOVE_VEL went out since
+        self._stopping = False    # inside _stop_motion (a fault raised there must not recurse)
+        self._tx_fail_streak = 0  # consecutive failed per-tick sends
+        self._throttle = Throttle()
         self._limits: tuple[Vec6, Vec6, Vec6, Vec6] | None = None
         self._max_cur_ma = [0] * 6
         self._seq = 0
@@ -107,12 +125,13 @@ class PowerballSmp(ArmDriver):
         self._last_log: dict[str, float] = {}
         self.counters: dict[str, int] = dict.fromkeys(
             ("frames_rx", "frames_tx", "error_frames", "decode_errors", "fragment_orphans",
-             "unknown_frames", "stale", "send_errors", "velocity_clamped", "refused_near_limit",
-             "failure_replies", "commands", "stops", "implausible_states"), 0)
+             "unknown_frames", "stale", "send_errors", "tx_full", "velocity_clamped",
+             "refused_near_limit", "failure_replies", "commands", "stops",
+             "implausible_states"), 0)
 
     # -- lifecycle -----------------------------------------------------------------------------
     async def _open(self) -> None:
-        channel = resolve_endpoint(self.cfg.channel, self.context.sim)
+        channel = self._endpoint("channel", self.cfg.channel)
         try:
             self._bus = can.Bus(interface=self.cfg.interface, channel=channel,
                                 bitrate=self.cfg.bitrate)
@@ -173,7 +192,7 @@ class PowerballSmp(ArmDriver):
                                (Cmd.SET_TARGET_CUR, values[ConfigParam.MAX_CUR] * fc)):
                 await asyncio.sleep(0.001)
                 await self._request(j, smp.encode_set_target(cmd, int(value)), cmd)
-        self._limits = (tuple(mins), tuple(maxs), tuple(vels), tuple(accs))  # type: ignore[assignment]
+        self._limits = (_vec6(mins), _vec6(maxs), _vec6(vels), _vec6(accs))
         self.log.info("joint_limits_read", min_rad=mins, max_rad=maxs, vmax_rad_s=vels,
                       amax_rad_s2=accs)
         for j in self._joints:   # periodic position + velocity broadcast
@@ -202,7 +221,7 @@ class PowerballSmp(ArmDriver):
             await asyncio.sleep(self.cfg.state_period_ms / 1000.0 * 2)
         for j in self._joints:
             self._send(j, smp.encode_move_vel(0))
-        self._stopped_for_fault = False
+        self._braked = False
 
     async def _stop(self) -> None:
         self._stop_motion()
@@ -251,22 +270,19 @@ class PowerballSmp(ArmDriver):
         now = time.monotonic_ns()
         if not self.active or self._bus is None:
             return JointCommand(t_ns=now, seq=self._cmd_seq, velocity=_ZERO6, mode=CommandMode.STOP)
-        if self._faults:
-            if not self._stopped_for_fault:
-                self._stop_motion()
-            return JointCommand(t_ns=now, seq=self._cmd_seq, velocity=_ZERO6, mode=CommandMode.STOP)
         if cmd.mode is not CommandMode.VELOCITY:
             code = Cmd.CMD_FAST_STOP if cmd.mode is CommandMode.FAST_STOP else Cmd.CMD_STOP
-            for j in self._joints:
-                self._send(j, smp.encode_simple(code))
+            self._braked = self._send_to_all(smp.encode_simple(code))
             self.counters["stops"] += 1
             return JointCommand(t_ns=now, seq=self._cmd_seq, velocity=_ZERO6, mode=cmd.mode)
         if not all(math.isfinite(v) for v in cmd.velocity):
             self._fault("command:non_finite", f"velocity command {cmd.velocity}")
-            self._stop_motion()
+            if not self._braked:   # a repeat of the fault does not brake in _fault again
+                self._stop_motion()
             return JointCommand(t_ns=now, seq=self._cmd_seq, velocity=_ZERO6, mode=CommandMode.STOP)
-        sent = []
+        sent: list[float] = []
         lim = self._limits
+        faults_before = len(self._faults)
         for j, v in zip(self._joints, cmd.velocity, strict=True):
             if lim is not None:
                 i = j.index
@@ -279,29 +295,31 @@ class PowerballSmp(ArmDriver):
                     v = 0.0
                     self.counters["refused_near_limit"] += 1
             mdeg = smp.rad_to_mdeg(v)
-            self._send(j, smp.encode_move_vel(mdeg))
+            if self._send_now(j, smp.encode_move_vel(mdeg)):
+                self._braked = False
+            if len(self._faults) > faults_before:
+                # a send failure became a fault (and braked the arm): no MOVE_VEL after the stop
+                return JointCommand(t_ns=now, seq=self._cmd_seq, velocity=_ZERO6,
+                                    mode=CommandMode.STOP)
             sent.append(mdeg * smp.RAD_PER_MDEG)
         self.counters["commands"] += 1
-        return JointCommand(t_ns=now, seq=self._cmd_seq, velocity=tuple(sent),  # type: ignore[arg-type]
+        return JointCommand(t_ns=now, seq=self._cmd_seq, velocity=_vec6(sent),
                             mode=CommandMode.VELOCITY)
 
     def _stop_motion(self) -> None:
-        """CMD_STOP (brake) to every node; synchronous, from any state, never raises."""
+        """CMD_STOP (brake) to every node; synchronous, non-blocking, from any state, never raises."""
+        if self._stopping:
+            return
+        self._stopping = True
         try:
-            self._stopped_for_fault = bool(self._faults)
             if self._bus is None:
                 return
-            for j in self._joints:
-                try:
-                    self._bus.send(can.Message(arbitration_id=smp.CMD_ID_BASE + j.node_id,
-                                               data=smp.encode_simple(Cmd.CMD_STOP),
-                                               is_extended_id=False), timeout=0.005)
-                    self.counters["frames_tx"] += 1
-                except Exception:
-                    self.counters["send_errors"] += 1
+            self._braked = self._send_to_all(smp.encode_simple(Cmd.CMD_STOP))
             self.counters["stops"] += 1
-        except Exception:   # noqa: BLE001 - the safe-state path must not raise
+        except Exception:  # noqa: BLE001 - the safe-state path must not raise
             pass
+        finally:
+            self._stopping = False
 
     def joint_limits(self) -> tuple[Vec6, Vec6, Vec6, Vec6] | None:
         """(min_pos rad, max_pos rad, max_vel rad/s, max_acc rad/s²) as GET_CONFIG reported."""
@@ -310,9 +328,9 @@ class PowerballSmp(ArmDriver):
     def reset_faults(self) -> None:
         """CMD_ACK to joints in error, then clear the latched faults (re-raised if they persist)."""
         grace = time.monotonic_ns() + int(max(4 * self.cfg.state_period_ms / 1000.0, 0.02) * 1e9)
-        for j in self._joints:
+        for j in self._joints:   # called from the control tick: non-blocking sends
             if j.error != smp.NO_ERROR or j.state & StateBit.ERROR:
-                self._send(j, smp.encode_simple(Cmd.CMD_ACK))
+                self._send_now(j, smp.encode_simple(Cmd.CMD_ACK))
                 j.error = smp.NO_ERROR
                 j.ack_until_ns = grace
         if self._faults:
@@ -323,6 +341,9 @@ class PowerballSmp(ArmDriver):
         faults = tuple(self._faults)
         if faults:
             level, msg = HealthLevel.ERROR, "; ".join(f"{k}: {v}" for k, v in self._faults.items())
+        elif self._tx_fail_streak:
+            level, msg = HealthLevel.WARN, (f"{self._tx_fail_streak} consecutive CAN sends "
+                                            "failed (TX queue full?)")
         elif self.counters["decode_errors"] or self.counters["fragment_orphans"]:
             level, msg = HealthLevel.WARN, "malformed frames seen"
         else:
@@ -418,12 +439,12 @@ class PowerballSmp(ArmDriver):
             return
         self._faults[name] = reason
         self.log.error("arm_fault", fault=name, reason=reason, active=self.active)
-        if self.active and not self._stopped_for_fault:
+        if self.active and not self._braked:   # the immediate reaction, once per new fault
             self._stop_motion()
 
     def _clear_faults(self) -> None:
         self._faults.clear()
-        self._stopped_for_fault = False
+        self._tx_fail_streak = 0
 
     def _log_limited(self, event: str, **kw: object) -> None:
         now = time.monotonic()
@@ -432,25 +453,67 @@ class PowerballSmp(ArmDriver):
             self.log.warning(event, **kw)
 
     def _send(self, j: _Joint, data: bytes) -> None:
+        """Start-up/shutdown send (async lifecycle, never in a tick): may wait a few ms."""
         if self._bus is None:
             return
         try:
             self._bus.send(can.Message(arbitration_id=smp.CMD_ID_BASE + j.node_id, data=data,
-                                       is_extended_id=False), timeout=0.005)
+                                       is_extended_id=False), timeout=_LIFECYCLE_SEND_TIMEOUT_S)
             self.counters["frames_tx"] += 1
         except (can.CanError, OSError, ValueError) as exc:
             self.counters["send_errors"] += 1
             self._fault("bus:error", f"send to node {j.node_id} failed: {exc!r}")
 
+    def _send_now(self, j: _Joint, data: bytes) -> bool:
+        """
+        Per-tick send: ``timeout=0`` (python-can never waits); True when the frame went out.
+
+        A full TX queue (any ``can.CanError``, ``OSError`` ENOBUFS/EAGAIN) is counted and
+        logged at most once a second; ``max_tx_failures`` consecutive failures are the fault
+        ``arm:tx_full``.  Any other error is ``bus:error`` at once.  Never raises.
+        """
+        bus = self._bus
+        if bus is None:
+            return False
+        try:
+            bus.send(can.Message(arbitration_id=smp.CMD_ID_BASE + j.node_id, data=data,
+                                 is_extended_id=False), timeout=0)
+        except Exception as exc:  # noqa: BLE001 - classified below; a tick never raises
+            self.counters["send_errors"] += 1
+            self._tx_fail_streak += 1
+            if _is_tx_full(exc):
+                self.counters["tx_full"] += 1
+                suppressed = self._throttle.take("arm_tx_full", time.monotonic())
+                if suppressed is not None:
+                    self.log.warning("arm_tx_full", node=j.node_id, error=repr(exc),
+                                     consecutive=self._tx_fail_streak,
+                                     count=self.counters["tx_full"], suppressed=suppressed)
+            else:
+                self._fault("bus:error", f"send to node {j.node_id} failed: {exc!r}")
+            if self._tx_fail_streak >= self.cfg.max_tx_failures:
+                self._fault(FAULT_TX_FULL, f"{self._tx_fail_streak} consecutive CAN sends failed "
+                            f"(last: {exc!r}); check the bus (load, wiring, termination)")
+            return False
+        self.counters["frames_tx"] += 1
+        self._tx_fail_streak = 0
+        return True
+
+    def _send_to_all(self, data: bytes) -> bool:
+        """The same frame to every node, per tick; True when all six went out."""
+        ok = True
+        for j in self._joints:
+            ok = self._send_now(j, data) and ok
+        return ok
+
     def _all_fresh(self) -> bool:
         now = time.monotonic_ns()
         return all(j.t_ns and now - j.t_ns <= self.cfg.stale_after_s * 1e9 for j in self._joints)
 
-    async def _wait(self, cond: object, timeout_s: float, what: str) -> None:
+    async def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s
         while True:
             self._drain()
-            if cond():  # type: ignore[operator]
+            if cond():
                 return
             if time.monotonic() > deadline:
                 raise DriverError(f"{self.name}: timed out waiting for {what}; check the arm "
@@ -497,3 +560,17 @@ class PowerballSmp(ArmDriver):
                 self.log.warning("bus_not_quiet", waited_s=round(now - start, 3))
                 return
             await asyncio.sleep(0.001)
+
+
+def _vec6(xs: Sequence[float]) -> Vec6:
+    return (xs[0], xs[1], xs[2], xs[3], xs[4], xs[5])
+
+
+def _is_tx_full(exc: BaseException) -> bool:
+    """
+    A send the interface refused (socketcan "Transmit buffer full" / ENOBUFS, pcan QXMTFULL,
+    a full virtual queue): python-can reports them all as ``CanError``, the OS as ENOBUFS/EAGAIN.
+    """
+    if isinstance(exc, can.CanError):
+        return True
+    return isinstance(exc, OSError) and exc.errno in _TX_FULL_ERRNOS

@@ -22,6 +22,7 @@ import zenoh
 
 from teleopd.drivers.base import DriverConfig, DriverContext, Health, HealthLevel
 from teleopd.drivers.contracts.master import MasterLink
+from teleopd.drivers.resources import ZENOH_PREFIX, ZENOH_SESSION
 from teleopd.core.errors import DriverError
 from teleopd.core.messages import Feedback, MasterState
 from teleopd.core.wire import (
@@ -42,12 +43,13 @@ class ZenohMasterConfig(DriverConfig):
     """Options of the ``zenoh-master`` driver."""
 
     session: Literal["auto", "shared", "own"] = "auto"
-    """auto: the daemon's session when it passes one (context.extras["zenoh_session"]), else
-    open our own; shared: require the daemon's; own: always open one from ``zenoh``."""
+    """auto: the daemon's session when it passes one (``ZENOH_SESSION`` in the context's
+    resources), else open our own; shared: require the daemon's; own: always open one from
+    ``zenoh``."""
     zenoh: ZenohConfig = ZenohConfig()
     """Settings of our own session (unused with the daemon's)."""
     prefix: Prefix | None = None
-    """Key prefix; default: context.extras["zenoh_prefix"], else ``zenoh.prefix``."""
+    """Key prefix; default: the context's ``ZENOH_PREFIX`` resource, else ``zenoh.prefix``."""
     heartbeat_timeout_s: float = pydantic.Field(0.1, gt=0.0, le=5.0)
     """No valid sample for this long = stale: 20 samples at the master's 200 Hz, 5 at 50 Hz."""
 
@@ -82,7 +84,7 @@ class ZenohMaster(MasterLink):
 
     # -- lifecycle -----------------------------------------------------------------------
     async def _open(self) -> None:
-        shared = self.context.extras.get("zenoh_session")
+        shared = self.context.resources.get(ZENOH_SESSION)
         if self.cfg.session == "shared" and shared is None:
             raise DriverError(f"{self.name}: session = 'shared' but the daemon passed no zenoh "
                               "session; use session = 'auto' or 'own'")
@@ -95,7 +97,7 @@ class ZenohMaster(MasterLink):
                 raise DriverError(f"{self.name}: cannot open zenoh session ({exc}); check "
                                   f"{self.name}.options.zenoh listen/connect endpoints") from exc
             self._own_session = True
-        self.prefix = (self.cfg.prefix or self.context.extras.get("zenoh_prefix")
+        self.prefix = (self.cfg.prefix or self.context.resources.get(ZENOH_PREFIX)
                        or self.cfg.zenoh.prefix)
         self.log = self.log.bind(prefix=self.prefix)
 
