@@ -114,7 +114,7 @@ async def _driver_io(seconds: float) -> tuple[float, float, int]:
     ch = f"bench-smp-{uuid.uuid4().hex}"
     sim = PowerballSimulator(RigModel(), {"channel": ch})
     sim.start()
-    drv = PowerballSmp("arm", PowerballSmpConfig(channel=ch, quiet_s=0.02))
+    drv = PowerballSmp("arm", PowerballSmpConfig(interface="virtual", channel=ch, quiet_s=0.02))
     costs = []
     try:
         await drv.open()

@@ -12,7 +12,8 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from teleopd.app import config
-from teleopd.app.daemon import Daemon, serve
+from teleopd.app.daemon import serve
+from teleopd.app.root import Rig
 from teleopd.transport.zenoh_link import free_loopback_port
 
 
@@ -29,21 +30,22 @@ def sim_config(tmp: Path, prefix: str, *replace: tuple[str, str]) -> config.Conf
     return config.loads(text, f"{prefix.replace('/', '-')}.toml")
 
 
-async def until(pred: Callable[[], bool], timeout_s: float, what: str, d: Daemon) -> None:
+async def until(pred: Callable[[], bool], timeout_s: float, what: str, d: Rig) -> None:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if pred():
             return
         await asyncio.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}: {d.sm.state.value} ({d.sm.reason}); "
-                         f"{d.status()}")
+    assert d.cycle is not None and d.status is not None
+    raise AssertionError(f"timed out waiting for {what}: {d.cycle.sm.state.value} "
+                         f"({d.cycle.sm.reason}); {d.status.status()}")
 
 
 @asynccontextmanager
-async def serving(cfg: config.Config, out: dict[str, object]) -> AsyncIterator[Daemon]:
+async def serving(cfg: config.Config, out: dict[str, object]) -> AsyncIterator[Rig]:
     """The running daemon; on exit it is shut down and its exit code stored in ``out["rc"]``."""
     trigger = asyncio.Event()
-    ready: asyncio.Future[Daemon] = asyncio.get_running_loop().create_future()
+    ready: asyncio.Future[Rig] = asyncio.get_running_loop().create_future()
     task = asyncio.create_task(serve(cfg, shutdown_trigger=trigger, on_ready=ready.set_result))
     d = await asyncio.wait_for(ready, 20.0)
     try:

@@ -16,7 +16,7 @@ class TestShippedConfigs:
     def test_packaged_sim_default_valid(self) -> None:
         """The packaged simulated rig validates and uses loopback zenoh without scouting."""
         c = config.load_default_sim()
-        z = c.section("zenoh")
+        z = c.root.zenoh
         assert all("127.0.0.1" in e for e in (*z.listen, *z.connect))
         assert z.multicast_scouting is False
         assert c.root.sim is not None and c.root.sim.operator.enabled
@@ -27,7 +27,7 @@ class TestShippedConfigs:
         assert c.root.sim is None
         assert c.root.arm.options["channel"] == "can0"
         assert c.root.ft is not None and c.root.ft.options["bitrate"] == 250000
-        assert c.section("zenoh").multicast_scouting is False
+        assert c.root.zenoh.multicast_scouting is False
 
 
 def _with(path: str, value: object) -> dict[str, object]:
@@ -80,3 +80,42 @@ class TestRealRigGuards:
         with pytest.raises(ConfigError) as exc:
             config.validate(data, "rig.toml")
         assert path in str(exc.value) and "simulated rig" in str(exc.value)
+
+
+class TestTypedSections:
+    def test_sections_are_their_stage_models(self) -> None:
+        """Each section is the typed model of the code that uses it (no string table, no Any)."""
+        from teleopd.pipeline.ft.stage import FtPipelineConfig
+        from teleopd.pipeline.kinematics.powerball import KinematicsConfig
+
+        root = config.load_default_sim().root
+        assert isinstance(root.kinematics, KinematicsConfig)
+        assert isinstance(root.ft_pipeline, FtPipelineConfig)
+
+    def test_control_rate_has_one_source(self) -> None:
+        """control.rate_hz is refused: the controller runs at rates.arm_hz, derived at build."""
+        import tomllib
+
+        data = tomllib.loads(config.default_sim_text())
+        data.setdefault("control", {})["rate_hz"] = 100.0
+        with pytest.raises(ConfigError) as exc:
+            config.validate(data, "t.toml")
+        assert "rates.arm_hz" in str(exc.value)
+        root = config.load_default_sim().root
+        assert root.control_at_rate().rate_hz == root.rates.arm_hz
+
+    def test_kalman_rate_is_not_configurable(self) -> None:
+        """The Kalman filter's rate comes from rates.ft_hz; the old key gets a clear error."""
+        text = config.default_sim_text() + "\n[ft_pipeline.kalman]\nsample_rate_hz = 600.0\n"
+        with pytest.raises(ConfigError) as exc:
+            config.loads(text, "t.toml")
+        assert "sample_rate_hz" in str(exc.value)
+
+    def test_unknown_driver_names_the_key(self) -> None:
+        """An unknown driver names the config key, the value and the installed drivers."""
+        text = config.default_sim_text().replace('driver = "schunk-powerball-smp"',
+                                                 'driver = "schunk-powerball-smpx"', 1)
+        with pytest.raises(ConfigError) as exc:
+            config.loads(text, "t.toml")
+        msg = str(exc.value)
+        assert "arm.driver = 'schunk-powerball-smpx'" in msg and "schunk-powerball-smp" in msg

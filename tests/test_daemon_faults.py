@@ -20,7 +20,8 @@ import structlog
 from structlog.testing import capture_logs
 
 from teleopd.app import config
-from teleopd.app.daemon import Daemon
+from teleopd.app.root import Rig as Daemon
+from teleopd.pipeline.control.arm_cycle import Request
 from tests.inprocess import serving, sim_config, until
 
 
@@ -33,20 +34,18 @@ async def _engage(d: Daemon) -> None:
     """Operator: enable, then release and press the deadman."""
     for name in ("reset", "enable"):
         fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
-        from teleopd.app.daemon import Request
-
-        d.ch.requests.put(Request(name, {}, fut))
+        d.channels.requests.put(Request(name, {}, token=fut))
         await asyncio.wait_for(fut, 2.0)
     d.operator.set_deadman(False)
     await asyncio.sleep(0.15)
     d.operator.set_deadman(True)
-    await until(lambda: d.sm.state.value == "teleop", 5.0, "teleop", d)
-    await until(lambda: max(abs(v) for v in d.ch.commands.peek().velocity) > 1e-3,  # type: ignore[union-attr]
+    await until(lambda: d.cycle.sm.state.value == "teleop", 5.0, "teleop", d)
+    await until(lambda: max(abs(v) for v in d.channels.commands.peek().velocity) > 1e-3,  # type: ignore[union-attr]
                  15.0, "the arm moving", d)
 
 
 def _arm_stopped(d: Daemon) -> bool:
-    cmd = d.ch.commands.peek()
+    cmd = d.channels.commands.peek()
     return bool(cmd is not None and all(v == 0.0 for v in cmd.velocity)
                 and d.sim is not None and d.sim.model.snapshot().brakes_on)
 
@@ -63,13 +62,13 @@ async def _scenario(cfg: config.Config, results: dict[str, Any]) -> None:
         }
         for name, (inject, expect, undo) in faults.items():
             await _engage(d)
-            moving = d.sm.state.value == "teleop" and max(
-                abs(v) for v in d.ch.commands.peek().velocity) > 1e-3  # type: ignore[union-attr]
+            moving = d.cycle.sm.state.value == "teleop" and max(
+                abs(v) for v in d.channels.commands.peek().velocity) > 1e-3  # type: ignore[union-attr]
             t0 = time.monotonic()
             inject()
-            await until(lambda: d.sm.state.value == "fault", 2.0, f"fault state ({name})", d)
+            await until(lambda: d.cycle.sm.state.value == "fault", 2.0, f"fault state ({name})", d)
             await until(lambda: _arm_stopped(d), 2.0, f"arm stopped ({name})", d)
-            st = d.status()
+            st = d.status.status()
             results[name] = {"faults": st["faults"], "state": st["daemon"]["state"],
                              "moving_before": moving, "t_stop_s": time.monotonic() - t0,
                              "expect": expect}

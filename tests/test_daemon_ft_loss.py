@@ -16,7 +16,7 @@ import structlog
 from structlog.testing import capture_logs
 
 from teleopd.app import config
-from teleopd.app.daemon import Daemon
+from teleopd.app.root import Rig as Daemon
 from tests.inprocess import serving, sim_config, until
 
 
@@ -26,7 +26,7 @@ def _config(tmp: Path) -> config.Config:
 
 
 def _moving(d: Daemon) -> bool:
-    cmd = d.ch.commands.peek()
+    cmd = d.channels.commands.peek()
     return cmd is not None and max(abs(v) for v in cmd.velocity) > 1e-3
 
 
@@ -34,27 +34,27 @@ async def _scenario(cfg: config.Config, out: dict[str, Any]) -> None:
     async with serving(cfg, out) as d:
         ft_sim = d.sim.device("ft")  # type: ignore[union-attr]
         # start-up arc, then the scripted operator engages; hold the handle from here on
-        await until(lambda: d.ch.wrench.latest(0.1) is not None, 90.0, "a compensated wrench", d)
+        await until(lambda: d.channels.wrench.latest(0.1) is not None, 90.0, "a compensated wrench", d)
         d.operator.set_deadman(False)
         await asyncio.sleep(0.2)
         d.operator.set_deadman(True)
-        await until(lambda: d.sm.state.value == "teleop" and _moving(d), 20.0, "teleop, moving", d)
+        await until(lambda: d.cycle.sm.state.value == "teleop" and _moving(d), 20.0, "teleop, moving", d)
         t0 = time.monotonic()
         ft_sim.silence(True)
-        await until(lambda: d.sm.state.value == "enabled", 3.0, "disengaged on F/T loss", d)
+        await until(lambda: d.cycle.sm.state.value == "enabled", 3.0, "disengaged on F/T loss", d)
         out["t_disengage_s"] = time.monotonic() - t0
-        out["reason"] = d.sm.reason
+        out["reason"] = d.cycle.sm.reason
         await until(lambda: not _moving(d), 3.0, "the arm stopped", d)
         # the handle is still held: no re-engage without a fresh press
         await asyncio.sleep(0.5)
-        out["state_while_held"] = d.sm.state.value
+        out["state_while_held"] = d.cycle.sm.state.value
         # a deliberate fresh press: teleoperation goes on without the sensor, and stays on
         d.operator.set_deadman(False)
         await asyncio.sleep(0.2)
         d.operator.set_deadman(True)
-        await until(lambda: d.sm.state.value == "teleop", 5.0, "re-engaged without F/T", d)
+        await until(lambda: d.cycle.sm.state.value == "teleop", 5.0, "re-engaged without F/T", d)
         await asyncio.sleep(1.0)
-        out["state_after_reengage"] = d.sm.state.value
+        out["state_after_reengage"] = d.cycle.sm.state.value
         out["ft_faults"] = list(d.ft.health().faults)  # type: ignore[union-attr]
         ft_sim.silence(False)
 

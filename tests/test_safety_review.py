@@ -23,7 +23,7 @@ from teleopd.core.messages import CommandMode, JointCommand, JointState, MasterS
 from teleopd.pipeline.control.arm_law import ArmLaw
 from teleopd.pipeline.ft.arc import ArcConfig, ArcRoutine, Phase
 from teleopd.pipeline.control.teleop_state import Inputs, State, TeleopStateMachine
-from teleopd.runtime.channels import Aged
+from teleopd.pipeline.kinematics.powerball import PowerballKinematics
 from teleopd.sim.devices.powerball_smp import PowerballSimulator
 from teleopd.sim.model import RigModel
 from teleopd.transport.zenoh_link import free_loopback_port
@@ -83,14 +83,15 @@ class TestCalibrationNeedsOperator:
 
 
 class TestSafeStopLatch:
-    def test_command_after_safe_stop_is_stop(self) -> None:
-        """After stop_motion the driver sends nothing but STOP until resume_motion."""
+    def test_safe_stop_brakes_and_the_driver_latches_nothing(self) -> None:
+        """stop_motion brakes at once without a trip; the stop latch is the control cycle's
+        (FAULT until reset + enable), so the driver forwards the next command."""
         async def body() -> None:
             channel = f"rev-{uuid.uuid4().hex}"
             model = RigModel()
             sim = PowerballSimulator(model, {"channel": channel})
             sim.start()
-            drv = PowerballSmp("arm", PowerballSmpConfig(channel=channel, quiet_s=0.02))
+            drv = PowerballSmp("arm", PowerballSmpConfig(interface="virtual", channel=channel, quiet_s=0.02))
             try:
                 await drv.open()
                 await drv.configure()
@@ -102,12 +103,10 @@ class TestSafeStopLatch:
                     await asyncio.sleep(0.004)
                 assert sim.trips == 0
                 drv.stop_motion()
-                sent = drv.write_command(JointCommand(t_ns=time.monotonic_ns(), seq=1, velocity=v))
-                assert sent.mode is CommandMode.STOP and sent.velocity == (0.0,) * 6
                 await asyncio.sleep(0.05)
+                s = drv.read_state()
+                assert s is not None and s.brakes_on
                 assert sim.trips == 0
-                drv.resume_motion()
-                drv.read_state()
                 sent = drv.write_command(JointCommand(t_ns=time.monotonic_ns(), seq=2,
                                                       velocity=(0.001,) * 6))
                 assert sent.mode is CommandMode.VELOCITY
@@ -169,8 +168,9 @@ class TestBranchChangeRefused:
         """A master step to a pose that needs another IK branch is not executed while engaged:
         the joint target moves at most one bounded step, and a refused branch change asks the
         state machine to disengage."""
-        cfg = config.load_default_sim()
-        law = ArmLaw.from_config(cfg, None, 250.0)
+        root = config.load_default_sim().root
+        law = ArmLaw.build(PowerballKinematics(root.kinematics), root.mapping,
+                           root.control_at_rate(), None, root.rates.arm_hz)
         q0 = (0.0, -0.495, 0.699, 0.0, 1.947, 0.0)
         js = JointState(t_ns=time.monotonic_ns(), seq=1, position=q0, velocity=(0.0,) * 6)
 
@@ -179,19 +179,18 @@ class TestBranchChangeRefused:
                                orientation=(0.0, 0.0, 1.0, 0.0), joints=(0.0,) * 7, deadman=True)
 
         assert law.engage(master(0.6), js)
-        law.step(time.monotonic_ns(), Aged(master(0.6), 0.0), Aged(js, 0.0), True)
+        law.step(time.monotonic_ns(), master(0.6), 0.0, js, True)
         before = law._last_target  # noqa: SLF001
         assert before is not None
         refused = 0
         for far in (master(-0.6), master(0.6, 1.2), master(2.5), master(-4.9)):
-            law.disengage_request = None
             law._seed = before  # noqa: SLF001 - same starting point for each jump
-            law.step(time.monotonic_ns(), Aged(far, 0.0), Aged(js, 0.0), True)
+            res = law.step(time.monotonic_ns(), far, 0.0, js, True)
             after = law._last_target  # noqa: SLF001
             assert after is not None
             step = max(abs(a - b) for a, b in zip(after, before, strict=True))
             assert step <= law.kin.config.max_step_rad + 1e-9, (far.position, step)
-            refused += law.disengage_request is not None
+            refused += res.disengage is not None
         assert law.ik_status["BRANCH_CHANGE"] == refused
         assert refused >= 1, "no jump needed another branch: the refusal path was not exercised"
 
@@ -220,7 +219,7 @@ class TestImplausibleDriveState:
             model = RigModel()
             sim = PowerballSimulator(model, {"channel": channel})
             sim.start()
-            drv = PowerballSmp("arm", PowerballSmpConfig(channel=channel, quiet_s=0.02))
+            drv = PowerballSmp("arm", PowerballSmpConfig(interface="virtual", channel=channel, quiet_s=0.02))
             bus = can.Bus(interface="virtual", channel=channel)
             try:
                 await drv.open()

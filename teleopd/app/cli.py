@@ -11,11 +11,19 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import signal
 import sys
 from pathlib import Path
 
+import structlog
+
 from teleopd import __version__
+from teleopd.app import config
+from teleopd.app.daemon import serve
 from teleopd.core.errors import TeleopError
+from teleopd.drivers import registry
+from teleopd.runtime import log as tlog
+from teleopd.runtime.supervisor import signal_event
 
 EXIT_CONFIG = 2          # check-config: invalid file
 EXIT_RUN_CONFIG = 78     # run: EX_CONFIG; the unit's RestartPreventExitStatus stops restart loops
@@ -39,9 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load(path: Path | None):  # type: ignore[no-untyped-def]
-    from teleopd.app import config
-
+def _load(path: Path | None) -> config.Config:
     return config.load(path) if path is not None else config.load_default_sim()
 
 
@@ -57,44 +63,30 @@ def main(argv: list[str] | None = None) -> int:
               f"master={cfg.root.master.driver})")
         return 0
     if args.cmd == "drivers":
-        from teleopd.drivers import registry
-
         for i in registry.describe():
             print(f"{i.name:24} {i.kind or '?':12} {i.target}  [{i.distribution}]")
         return 0
     if args.cmd == "default-config":
-        from teleopd.app import config
-
         print(config.default_sim_text(), end="")
         return 0
     return _run(args)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from teleopd.runtime import log as tlog
-
     try:
         cfg = _load(args.config)
     except TeleopError as exc:
         print(f"teleopd: {exc}", file=sys.stderr)
         return EXIT_RUN_CONFIG
-    root = cfg.root
     if args.state_dir is not None:
-        object.__setattr__(root, "state_dir", args.state_dir)
+        cfg = config.Config(cfg.root.model_copy(update={"state_dir": args.state_dir}), cfg.source)
+    root = cfg.root
     tlog.setup(root.logging.level, args.log_format or root.logging.format)
-    import structlog
-
     structlog.get_logger("teleopd").info(
         "starting", version=__version__, config=cfg.source, rig=root.rig)
-    from teleopd.app.daemon import serve
-
     async def _main() -> int:
         trigger = None
         if args.duration is not None:
-            import signal
-
-            from teleopd.runtime.supervisor import signal_event
-
             trigger = signal_event(signal.SIGINT, signal.SIGTERM)
             asyncio.get_running_loop().call_later(args.duration, trigger.set)
         return await serve(cfg, shutdown_trigger=trigger)

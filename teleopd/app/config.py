@@ -1,15 +1,17 @@
 """
 Daemon configuration: pydantic models loaded from TOML.
 
-``config.py`` only composes: each driver validates its own ``options`` with its ``Config``
-class, and each pipeline stage owns its section model (kinematics, mapping, control, ft …).
-``load()`` validates the whole file, so ``teleopd check-config`` catches every error before a
-device is touched.  Error text names the key path, the value and the reason.
+``config.py`` only composes: each section is the typed model of the code that uses it
+(kinematics, mapping, control, ft_pipeline, calibration, feedback, zenoh, realtime, sim), and
+each driver validates its own ``options`` with its ``Config`` class.  Every rate has one source
+(``[rates]``); values derived from a rate (controller period, Kalman constants) are computed
+from it when the rig is built, never configured twice.  ``load()`` validates the whole file, so
+``teleopd check-config`` catches every error before a device is touched; error text names the
+key path, the value and the reason.
 """
 
 from __future__ import annotations
 
-import importlib
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -18,9 +20,18 @@ from typing import Any, Literal
 
 import pydantic
 
-from teleopd.drivers.registry import format_validation_error
 from teleopd.core.errors import ConfigError
+from teleopd.drivers import registry
+from teleopd.drivers.registry import format_validation_error
+from teleopd.pipeline.control.feedback import FeedbackConfig
+from teleopd.pipeline.control.joint_control import ControlConfig
+from teleopd.pipeline.control.mapping import MappingConfig
+from teleopd.pipeline.ft.arc import ArcConfig
+from teleopd.pipeline.ft.stage import FtPipelineConfig
+from teleopd.pipeline.kinematics.powerball import KinematicsConfig
+from teleopd.runtime.gc_tuning import RealtimeConfig
 from teleopd.sim.rig import SimConfig
+from teleopd.transport.zenoh_link import ZenohConfig
 
 
 class _Strict(pydantic.BaseModel):
@@ -73,19 +84,6 @@ class SafetyConfig(_Strict):
     ft_loss_s: float = pydantic.Field(0.1, gt=0)
 
 
-class FeedbackConfig(_Strict):
-    """Force -> virtual spring mapping (thesis 4.3.1, Tables 4.1/4.2)."""
-
-    force_min_n: float = 8.0       # slave force mapped to the minimum perceivable stiffness
-    force_max_n: float = 50.0      # slave force mapped to the maximum comfortable stiffness
-    stiffness_min: tuple[float, float, float, float, float, float] = (825, 790, 890, 5, 11, 14)
-    stiffness_max: tuple[float, float, float, float, float, float] = (2485, 2430, 2530, 18, 46, 37)
-    torque_min_nm: float = 0.8
-    torque_max_nm: float = 5.0
-    rest_offset_m: float = 0.010   # spring rest offset, linear (thesis 4.2.3)
-    rest_offset_rad: float = 0.1   # torsion
-
-
 class LoggingConfig(_Strict):
     level: Literal["debug", "info", "warning", "error"] = "info"
     format: Literal["auto", "json", "console"] = "auto"
@@ -101,13 +99,13 @@ class DaemonConfig(_Strict):
     thermometer: DriverSection | None = None
     gripper: DriverSection | None = None
     master: DriverSection
-    zenoh: dict[str, Any] = {}
-    kinematics: dict[str, Any] = {}
-    mapping: dict[str, Any] = {}
-    control: dict[str, Any] = {}
-    ft_pipeline: dict[str, Any] = {}
-    calibration: dict[str, Any] = {}
-    realtime: dict[str, Any] = {}
+    zenoh: ZenohConfig = ZenohConfig()
+    kinematics: KinematicsConfig = KinematicsConfig()
+    mapping: MappingConfig = MappingConfig()
+    control: ControlConfig = ControlConfig()
+    ft_pipeline: FtPipelineConfig = FtPipelineConfig()
+    calibration: ArcConfig = ArcConfig()
+    realtime: RealtimeConfig = RealtimeConfig()
     feedback: FeedbackConfig = FeedbackConfig()
     rates: RatesConfig = RatesConfig()
     safety: SafetyConfig = SafetyConfig()
@@ -115,34 +113,43 @@ class DaemonConfig(_Strict):
     logging: LoggingConfig = LoggingConfig()
     sim: SimConfig | None = None
 
+    @pydantic.model_validator(mode="before")
+    @classmethod
+    def _one_rate_source(cls, data: Any) -> Any:
+        if isinstance(data, dict) and isinstance(data.get("control"), dict) \
+                and "rate_hz" in data["control"]:
+            raise ValueError("control.rate_hz: the arm rate has one source, rates.arm_hz; "
+                             "remove control.rate_hz")
+        return data
 
-# Sections owned by other modules: key -> "module:Class".
-SECTIONS: dict[str, str] = {
-    "zenoh": "teleopd.transport.zenoh_link:ZenohConfig",
-    "kinematics": "teleopd.pipeline.kinematics.powerball:KinematicsConfig",
-    "mapping": "teleopd.pipeline.control.mapping:MappingConfig",
-    "control": "teleopd.pipeline.control.joint_control:ControlConfig",
-    "ft_pipeline": "teleopd.pipeline.ft.stage:FtPipelineConfig",
-    "calibration": "teleopd.pipeline.ft.arc:ArcConfig",
-    "realtime": "teleopd.runtime.gc_tuning:RealtimeConfig",
-}
+    def control_at_rate(self) -> ControlConfig:
+        """The controller's configuration at the arm task's rate (``rates.arm_hz``)."""
+        return self.control.model_copy(update={"rate_hz": self.rates.arm_hz})
+
+    def drivers(self) -> dict[str, DriverSection]:
+        """The configured devices, in set-up order (the arm last: it moves)."""
+        out: dict[str, DriverSection] = {}
+        for key in DEVICE_KEYS:
+            sec = self.device(key)
+            if sec is not None:
+                out[key] = sec
+        return out
+
+    def device(self, key: str) -> DriverSection | None:
+        return {"master": self.master, "thermometer": self.thermometer, "ft": self.ft,
+                "arm": self.arm, "gripper": self.gripper}[key]
+
+
+DEVICE_KEYS = ("master", "thermometer", "ft", "arm", "gripper")
+"""Config key of each device; the key is also the driver kind."""
 
 
 @dataclass(frozen=True)
 class Config:
-    """The validated configuration: the root plus each owned section as its own model."""
+    """The validated configuration and where it came from."""
 
     root: DaemonConfig
-    sections: dict[str, pydantic.BaseModel]
     source: str
-
-    def section(self, key: str) -> Any:
-        return self.sections[key]
-
-
-def _section_class(key: str) -> type[pydantic.BaseModel]:
-    mod, _, cls = SECTIONS[key].partition(":")
-    return getattr(importlib.import_module(mod), cls)  # type: ignore[no-any-return]
 
 
 def validate(data: dict[str, Any], source: str = "<config>") -> Config:
@@ -151,33 +158,23 @@ def validate(data: dict[str, Any], source: str = "<config>") -> Config:
         root = DaemonConfig.model_validate(data)
     except pydantic.ValidationError as exc:
         raise ConfigError(f"{source}: " + format_validation_error(exc)) from exc
-    sections: dict[str, pydantic.BaseModel] = {}
-    for key in SECTIONS:
-        try:
-            sections[key] = _section_class(key).model_validate(getattr(root, key))
-        except pydantic.ValidationError as exc:
-            raise ConfigError(f"{source}: " + format_validation_error(exc, prefix=key)) from exc
-    if root.sim is None and getattr(sections["ft_pipeline"], "calibrate_if_missing", False):
+    if root.sim is None and root.ft_pipeline.calibrate_if_missing:
         raise ConfigError(f"{source}: ft_pipeline.calibrate_if_missing = true: only allowed on the "
                           "simulated rig ([sim]); on a real arm the operator starts the arc")
     if root.sim is None and root.safety.auto_enable:
         raise ConfigError(f"{source}: safety.auto_enable = true: only allowed on the simulated "
                           "rig ([sim]); on a real arm the operator enables with teleopctl")
-    from teleopd.drivers import registry  # late: entry points are resolved only when validating
-
-    kinds = {"arm": "arm", "ft": "ft", "thermometer": "thermometer", "gripper": "gripper",
-             "master": "master"}
-    for key, kind in kinds.items():
-        sec: DriverSection | None = getattr(root, key)
-        if sec is None:
-            continue
-        cls = registry.load_class(sec.driver, kind)
+    for key, sec in root.drivers().items():
+        try:
+            cls = registry.load_class(sec.driver, key)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {key}.driver = {sec.driver!r}: {exc}") from exc
         try:
             cls.Config.model_validate(sec.options)
         except pydantic.ValidationError as exc:
             raise ConfigError(f"{source}: " + format_validation_error(
                 exc, prefix=f"{key}.options")) from exc
-    return Config(root, sections, source)
+    return Config(root, source)
 
 
 def load(path: str | Path) -> Config:

@@ -122,6 +122,12 @@ class GripperState(Message, frozen=True, gc=False, kw_only=True):
     faults: tuple[str, ...] = ()
 
 
+def vec6(values: Iterable[float]) -> Vec6:
+    """Six floats as a ``Vec6`` (raises ValueError on another length)."""
+    a, b, c, d, e, f = (float(v) for v in values)
+    return (a, b, c, d, e, f)
+
+
 def all_finite(values: Iterable[float]) -> bool:
     """True when every value is a finite float (NaN/inf reject a sample)."""
     return all(math.isfinite(v) for v in values)

@@ -13,11 +13,11 @@ fields are ignored so a newer master can talk to an older daemon.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import msgspec
 
-from teleopd.core.messages import Feedback, MasterState, Vec3, Vec6
+from teleopd.core.messages import Feedback, MasterState, Vec3, vec6
 
 WIRE_VERSION = 1
 
@@ -28,6 +28,18 @@ MAX_POSITION_M = 5.0          # an iiwa 14 reaches 0.82 m: beyond 5 m is not a p
 QUAT_NORM_TOLERANCE = 1e-2    # |q| within 1 ± 1 %; normalised on decode
 MAX_JOINT_RAD = 2 * math.pi   # iiwa joints are within ±175°: beyond 2π is corrupt
 FEEDBACK_MODES = ("free", "contact", "hold", "off")
+FeedbackMode = Literal["free", "contact", "hold", "off"]
+
+
+def _mode(m: str) -> FeedbackMode:
+    """A checked feedback mode (the caller has verified membership in FEEDBACK_MODES)."""
+    if m == "contact":
+        return "contact"
+    if m == "hold":
+        return "hold"
+    if m == "off":
+        return "off"
+    return "free"
 
 
 class WireError(ValueError):
@@ -91,7 +103,7 @@ MAX_PAYLOAD_BYTES = 4096
 """A master sample is ~150 bytes; anything far larger is refused before decoding."""
 
 
-def _decode(decoder: msgspec.msgpack.Decoder, data: bytes, what: str):  # type: ignore[no-untyped-def]
+def _decode(decoder: msgspec.msgpack.Decoder, data: bytes, what: str) -> Any:
     if len(data) > MAX_PAYLOAD_BYTES:
         raise WireError("malformed", f"{what}: {len(data)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
@@ -102,7 +114,7 @@ def _decode(decoder: msgspec.msgpack.Decoder, data: bytes, what: str):  # type: 
         raise WireError("malformed", f"{what}: {type(exc).__name__}") from exc
 
 
-def _decode_inner(decoder: msgspec.msgpack.Decoder, data: bytes, what: str):  # type: ignore[no-untyped-def]
+def _decode_inner(decoder: msgspec.msgpack.Decoder, data: bytes, what: str) -> Any:
     try:
         return decoder.decode(data)
     except msgspec.ValidationError as exc:
@@ -174,10 +186,8 @@ def feedback_to_wire(fb: Feedback, *, seq: int, t_ns: int) -> FeedbackWire:
         raise WireError("range", "feedback: negative stiffness")
     if fb.mode not in FEEDBACK_MODES:
         raise WireError("range", f"feedback: mode {fb.mode!r} not in {FEEDBACK_MODES}")
-    stiffness: Vec6 = tuple(float(v) for v in fb.stiffness)  # type: ignore[assignment]
-    offset: Vec6 = tuple(float(v) for v in fb.offset)  # type: ignore[assignment]
-    return FeedbackWire(version=WIRE_VERSION, seq=seq, t_ns=t_ns, stiffness=stiffness,
-                        offset=offset, mode=fb.mode,  # type: ignore[arg-type]
+    return FeedbackWire(version=WIRE_VERSION, seq=seq, t_ns=t_ns, stiffness=vec6(fb.stiffness),
+                        offset=vec6(fb.offset), mode=_mode(fb.mode),
                         echo_seq=max(0, fb.echo_seq), echo_t_ns=max(0, fb.echo_t_ns))
 
 

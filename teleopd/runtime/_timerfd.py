@@ -15,6 +15,11 @@ import os
 import sys
 import time
 from functools import cache
+from typing import Any
+
+_OS: Any = os
+"""``os`` seen as Any: ``timerfd_*`` exist from Python 3.13 only, and the stubs of the running
+Python decide whether mypy knows them (checked at run time by ``_use_os_module``)."""
 
 CLOCK_MONOTONIC = 1
 TFD_TIMER_ABSTIME = 1
@@ -59,10 +64,8 @@ class TimerFd:
         if not sys.platform.startswith("linux"):
             raise OSError("timerfd needs Linux")
         if _use_os_module():
-            self.fd: int = os.timerfd_create(  # type: ignore[attr-defined,unused-ignore]
-                time.CLOCK_MONOTONIC,
-                flags=os.TFD_NONBLOCK | os.TFD_CLOEXEC,  # type: ignore[attr-defined,unused-ignore]
-            )
+            self.fd: int = _OS.timerfd_create(
+                time.CLOCK_MONOTONIC, flags=_OS.TFD_NONBLOCK | _OS.TFD_CLOEXEC)
         else:
             fd = _libc().timerfd_create(CLOCK_MONOTONIC, _TFD_FLAGS)
             if fd < 0:
@@ -75,10 +78,8 @@ class TimerFd:
     def arm(self, first_ns: int, interval_ns: int) -> None:
         """Expire at absolute CLOCK_MONOTONIC ``first_ns`` and every ``interval_ns`` after."""
         if _use_os_module():
-            os.timerfd_settime_ns(  # type: ignore[attr-defined,unused-ignore]
-                self.fd, flags=os.TFD_TIMER_ABSTIME,  # type: ignore[attr-defined,unused-ignore]
-                initial=first_ns, interval=interval_ns,
-            )
+            _OS.timerfd_settime_ns(self.fd, flags=_OS.TFD_TIMER_ABSTIME,
+                                   initial=first_ns, interval=interval_ns)
             return
         spec = _Itimerspec(
             _Timespec(interval_ns // 1_000_000_000, interval_ns % 1_000_000_000),

@@ -1,8 +1,9 @@
 """
 In-process typed channels between tasks on one event loop.
 
-``Latest[T]`` carries state streams (a newer sample replaces an unread one; readers see its
-age).  ``Bounded[T]`` carries commands and events with an explicit drop policy.  Nothing is
+``Latest[T]`` carries stamped state streams (a newer sample replaces an unread one; readers see
+its age from the sample's own ``t_ns``).  ``Cell[T]`` holds an unstamped latest value (a mode, a
+calibration object).  ``Bounded[T]`` carries commands and events with an explicit drop policy.  Nothing is
 unbounded, nothing blocks the writer: a control tick never waits on a reader.
 """
 
@@ -13,9 +14,19 @@ import collections
 import enum
 import time
 from collections.abc import Callable
-from typing import Generic, NamedTuple, TypeVar
+from typing import Generic, NamedTuple, Protocol, TypeVar
 
 T = TypeVar("T")
+
+
+class Stamped(Protocol):
+    """A message stamped with its acquisition time (``time.monotonic_ns()``)."""
+
+    @property
+    def t_ns(self) -> int: ...
+
+
+S = TypeVar("S", bound=Stamped)
 
 
 class Aged(NamedTuple, Generic[T]):
@@ -25,7 +36,23 @@ class Aged(NamedTuple, Generic[T]):
     age_s: float
 
 
-class Latest(Generic[T]):
+class Cell(Generic[T]):
+    """Latest unstamped value: one writer, any number of readers; ``published`` counts writes."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._value: T | None = None
+        self.published = 0
+
+    def publish(self, value: T) -> None:
+        self._value = value
+        self.published += 1
+
+    def peek(self) -> T | None:
+        return self._value
+
+
+class Latest(Generic[S]):
     """
     Latest-value slot: one writer, any number of readers.
 
@@ -36,13 +63,13 @@ class Latest(Generic[T]):
     def __init__(self, name: str, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         self.name = name
         self._clock_ns = clock_ns
-        self._value: T | None = None
+        self._value: S | None = None
         self._unread = False
         self._event = asyncio.Event()
         self.published = 0
         self.overwritten = 0
 
-    def publish(self, value: T) -> None:
+    def publish(self, value: S) -> None:
         """Replace the current value; counts an overwrite when the old one was never read."""
         if self._unread:
             self.overwritten += 1
@@ -51,24 +78,24 @@ class Latest(Generic[T]):
         self.published += 1
         self._event.set()
 
-    def peek(self) -> T | None:
+    def peek(self) -> S | None:
         """Newest value regardless of age (status displays only; control uses ``latest``)."""
         return self._value
 
-    def latest(self, max_age_s: float | None = None) -> Aged[T] | None:
+    def latest(self, max_age_s: float | None = None) -> Aged[S] | None:
         """
         Newest value and its age, or ``None`` when there is none or it is older than max_age_s.
         """
         v = self._value
         if v is None:
             return None
-        age = (self._clock_ns() - v.t_ns) * 1e-9  # type: ignore[attr-defined]
+        age = (self._clock_ns() - v.t_ns) * 1e-9
         if max_age_s is not None and age > max_age_s:
             return None
         self._unread = False
         return Aged(v, age)
 
-    async def wait_next(self) -> T:
+    async def wait_next(self) -> S:
         """Wait until a value is published after this call (non-real-time consumers)."""
         self._event.clear()
         await self._event.wait()

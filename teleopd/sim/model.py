@@ -27,6 +27,7 @@ import numpy as np
 import pydantic
 from numpy.typing import NDArray
 
+from teleopd.core.messages import vec6
 from teleopd.pipeline.kinematics import powerball as kinematics
 
 G = 9.80665
@@ -167,7 +168,7 @@ class RigModel:
         """Actual (q, qd) now."""
         with self._lock:
             self._advance_locked(self._clock())
-            return tuple(self._q.tolist()), tuple(self._qd.tolist())  # type: ignore[return-value]
+            return vec6(self._q.tolist()), vec6(self._qd.tolist())
 
     def _flange_locked(self) -> NDArray[np.float64]:
         return kinematics.fk(self._q)
@@ -194,8 +195,8 @@ class RigModel:
             fc = self._contact_locked(t_bf)
             return ModelSnapshot(
                 t_s=self._t - self._t0,
-                q=tuple(self._q.tolist()), qd=tuple(self._qd.tolist()),  # type: ignore[arg-type]
-                qdd=tuple(self._qdd.tolist()),  # type: ignore[arg-type]
+                q=vec6(self._q.tolist()), qd=vec6(self._qd.tolist()),
+                qdd=vec6(self._qdd.tolist()),
                 brakes_on=bool(self._brakes.all()),
                 tip_base=(float(tip[0]), float(tip[1]), float(tip[2])),
                 contact_force_base=(float(fc[0]), float(fc[1]), float(fc[2])),

@@ -1,108 +1,133 @@
 """
-Arm control at the arm rate (250 Hz): master + joint state -> state machine -> law -> command.
+Arm control at the arm rate (250 Hz): read the ports -> ``ArmCycle.step`` -> write the command.
 
-Admin requests (enable, disable, reset) are applied here, at the top of a tick, so the state
-machine has one writer.
+Wiring only: every decision is the cycle's (pipeline/control/arm_cycle.py).  Admin requests and
+supervisor faults are drained from their channels at the top of a tick and handed to the cycle
+as data; the cycle's replies resolve the requesters' futures; its facts become log lines.
 """
 
 from __future__ import annotations
 
+import asyncio
 import time
-from collections.abc import Awaitable, Callable
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import structlog
 
-from teleopd.pipeline.control.teleop_state import Inputs, State
-from teleopd.services.calibration import procedure as calibration
-
-if TYPE_CHECKING:
-    from teleopd.app.daemon import Daemon
+from teleopd.core.messages import JointCommand, JointState, MasterState, Temperature, Wrench
+from teleopd.drivers.contracts.arm import ArmDriver
+from teleopd.drivers.contracts.ft import ForceTorqueDriver
+from teleopd.drivers.contracts.master import MasterLink
+from teleopd.pipeline.control.arm_cycle import ArcRecorded, ArmCycle, CycleInputs, Fact, Request
+from teleopd.pipeline.control.teleop_state import State
+from teleopd.runtime.channels import Bounded, Cell, Latest
+from teleopd.runtime.ticker import Ticker
 
 log = structlog.get_logger(__name__, task="arm_control")
 
 
-def make(d: Daemon) -> Callable[[], Awaitable[None]]:
-    async def run() -> None:
-        from teleopd.pipeline.control.arm_law import ArmLaw
+@dataclass(frozen=True)
+class Limits:
+    """Staleness limits (s) beyond which data are not acted on."""
 
-        law = ArmLaw.from_config(d.cfg, d.arm.joint_limits(), d.root.rates.arm_hz)
-        d.law = law  # type: ignore[attr-defined]
-        safety = d.root.safety
-        ticker = d.ticker("arm_control", d.root.rates.arm_hz)
-        ft_watch = FtLossWatch(d)
-        try:
-            async for tick in ticker:
-                t0 = time.perf_counter_ns()
-                for req in d.ch.requests.drain():
-                    from teleopd.services.admin.handlers import apply_request
-
-                    apply_request(d, req)
-                state = d.arm.read_state()
-                if state is not None:
-                    d.ch.joints.publish(state)
-                master = d.master.read()
-                if master is not None and (d.ch.master.peek() is not master):
-                    d.ch.master.publish(master)
-                m = d.ch.master.latest(safety.master_max_age_s)
-                js = d.ch.joints.latest(safety.joint_state_max_age_s)
-                decision = d.sm.update(Inputs(
-                    master_fresh=m is not None,
-                    deadman=bool(m is not None and m.value.deadman),
-                    peer_alive=d.master.peer_alive(),
-                    arm_fresh=js is not None,
-                    faults=js.value.faults if js is not None else (),
-                ))
-                if decision.engage and m is not None and js is not None:
-                    if not law.engage(m.value, js.value):
-                        why = law.mapper.reject_reason
-                        log.error("engage_failed", reason=why)
-                        d.sm.disengage(f"engage refused: {why}")
-                        decision = d.sm.update_moving_allowed()
-                ft_lost = ft_watch.update()
-                if ft_lost is not None and d.sm.state is State.TELEOP:
-                    log.error("ft_lost", reason=ft_lost, policy=safety.on_ft_loss)
-                    if safety.on_ft_loss == "disengage":
-                        d.sm.disengage(f"F/T sensor lost ({ft_lost}): force feedback off; "
-                                       "press the deadman to continue without it")
-                        decision = d.sm.update_moving_allowed()
-                cmd = law.step(tick.deadline_ns, m, js, decision.moving_allowed)
-                if law.disengage_request is not None:
-                    log.warning("disengaged", reason=law.disengage_request)
-                    d.sm.disengage(law.disengage_request)
-                    law.disengage_request = None
-                sent = d.arm.write_command(cmd)
-                law.sent(sent)
-                d.ch.commands.publish(sent)
-                if getattr(d, "calibration_job", None) is not None:
-                    calibration.on_tick(d, law, js.value if js is not None else None)
-                ticker.record_step(time.perf_counter_ns() - t0)
-        finally:
-            d.arm.stop_motion()
-            ticker.close()
-
-    return run
+    master_max_age_s: float
+    joint_state_max_age_s: float
+    wrench_max_age_s: float
+    ft_loss_s: float
+    temperature_max_age_s: float
 
 
-class FtLossWatch:
-    """
-    Reports the moment the F/T chain is lost: error-level sensor faults (silent, saturated,
-    status bits) or no compensated wrench for ``safety.ft_loss_s`` after there was one.  Only
-    the healthy -> lost edge is reported, so a re-engage without the sensor stays possible.
-    """
+@dataclass(frozen=True)
+class ArmControlPorts:
+    """What the arm-control task reads and writes; nothing else is reachable from it."""
 
-    def __init__(self, d: Daemon) -> None:
-        self.d = d
-        self._ok = False
+    ticker: Ticker
+    cycle: ArmCycle
+    arm: ArmDriver
+    master_link: MasterLink
+    ft: ForceTorqueDriver | None
+    limits: Limits
+    requests: Bounded[Request]          # operator requests (admin API), first come first served
+    internal: Bounded[Request]          # supervisor faults and I/O results: applied first
+    master: Latest[MasterState]         # written here (from the link), read by feedback
+    joints: Latest[JointState]          # written here
+    commands: Latest[JointCommand]      # written here: what was actually sent
+    wrench: Latest[Wrench]              # compensated, BASE (ft task)
+    ft_raw: Latest[Wrench]              # unfiltered, FLANGE (ft task), for calibration
+    temperature: Latest[Temperature]
+    has_calibration: Cell[bool]       # the F/T chain holds a calibration (ft task)
+    arcs: Bounded[ArcRecorded]          # finished routines for the calibration service
+    state: Cell[State]                # written here on every change of the cycle's state
 
-    def update(self) -> str | None:
-        d = self.d
-        if d.ft is None:
-            return None
-        faults = [f for f in d.ft.faults() if f.startswith("ft:")]
-        fresh = d.ch.wrench.latest(d.root.safety.ft_loss_s) is not None
-        ok = fresh and not faults
-        was_ok, self._ok = self._ok, ok
-        if was_ok and not ok:
-            return ", ".join(faults) if faults else f"no compensated wrench for {d.root.safety.ft_loss_s:g} s"
-        return None
+
+def _resolve(token: object, body: dict[str, object]) -> None:
+    if isinstance(token, asyncio.Future) and not token.done():
+        token.set_result(body)
+
+
+def _log_facts(facts: tuple[Fact, ...]) -> None:
+    for f in facts:
+        emit = log.error if f.level == "error" else log.warning if f.level == "warning" else log.info
+        emit(f.event, **f.fields)
+
+
+async def run(p: ArmControlPorts) -> None:
+    lim = p.limits
+    p.state.publish(p.cycle.state)
+    try:
+        async for tick in p.ticker:
+            t0 = time.perf_counter_ns()
+            state = p.arm.read_state()
+            if state is not None:
+                p.joints.publish(state)
+            m_new = p.master_link.read()
+            if m_new is not None and p.master.peek() is not m_new:
+                p.master.publish(m_new)
+            m = p.master.latest(lim.master_max_age_s)
+            js = p.joints.latest(lim.joint_state_max_age_s)
+            raw = p.ft_raw.peek()
+            temp = p.temperature.latest(lim.temperature_max_age_s)
+            cal = p.has_calibration.peek()
+            inp = CycleInputs(
+                t_ns=tick.deadline_ns,
+                master=m.value if m is not None else None,
+                master_age_s=m.age_s if m is not None else 0.0,
+                peer_alive=p.master_link.peer_alive(),
+                joints=js.value if js is not None else None,
+                ft_faults=(tuple(f for f in p.ft.faults() if f.startswith("ft:"))
+                           if p.ft is not None else None),
+                wrench_fresh=p.wrench.latest(lim.ft_loss_s) is not None,
+                ft_raw=(*raw.force, *raw.torque) if raw is not None else None,
+                ft_raw_fresh=p.ft_raw.latest(lim.wrench_max_age_s) is not None,
+                temperature_c=(temp.value.celsius if temp is not None and temp.value.valid
+                               else None),
+                has_calibration=bool(cal),
+            )
+            out = p.cycle.step(inp, p.internal.drain() + p.requests.drain())
+            sent = p.arm.write_command(out.command)
+            p.cycle.sent(sent)
+            p.commands.publish(sent)
+            if p.cycle.state is not p.state.peek():
+                p.state.publish(p.cycle.state)
+            for r in out.replies:
+                _resolve(r.token, r.body)
+            if out.facts:
+                _log_facts(out.facts)
+            if out.reset_drives is not None:
+                _reset_drives(p, out.reset_drives)
+            if out.arc_recorded is not None:
+                p.arcs.put(out.arc_recorded)
+            p.ticker.record_step(time.perf_counter_ns() - t0)
+    finally:
+        p.arm.stop_motion()
+        p.ticker.close()
+
+
+def _reset_drives(p: ArmControlPorts, token: object) -> None:
+    """Operator reset: acknowledge drive faults now; the cycle applies the outcome next tick."""
+    try:
+        p.arm.reset_faults()
+        result: dict[str, object] = {"ok": True}
+    except Exception as exc:  # noqa: BLE001 - reported to the operator
+        result = {"ok": False, "error": repr(exc)}
+    p.internal.put(Request("drives_reset", token=token, result=result))

@@ -7,31 +7,37 @@ A stale wrench sends zero stiffness ("off"), never the last value.
 from __future__ import annotations
 
 import time
-from collections.abc import Awaitable, Callable
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
+from teleopd.core.messages import Feedback, MasterState, Wrench
+from teleopd.drivers.contracts.master import MasterLink
 from teleopd.pipeline.control.feedback import SpringMapper
+from teleopd.pipeline.control.teleop_state import State
+from teleopd.runtime.channels import Cell, Latest
+from teleopd.runtime.ticker import Ticker
 
-if TYPE_CHECKING:
-    from teleopd.app.daemon import Daemon
+
+@dataclass(frozen=True)
+class FeedbackPorts:
+    ticker: Ticker
+    springs: SpringMapper
+    master_link: MasterLink
+    wrench_max_age_s: float
+    wrench: Latest[Wrench]
+    master: Latest[MasterState]
+    state: Cell[State]                 # the cycle's state (arm-control task)
+    feedback: Latest[Feedback]           # written here
 
 
-def make(d: Daemon) -> Callable[[], Awaitable[None]]:
-    async def run() -> None:
-        mapper = SpringMapper(d.root.feedback)
-        max_age = d.root.safety.wrench_max_age_s
-        ticker = d.ticker("feedback", d.root.rates.feedback_hz)
-        try:
-            async for tick in ticker:
-                t0 = time.perf_counter_ns()
-                w = d.ch.wrench.latest(max_age)
-                m = d.ch.master.peek()
-                fb = mapper(tick.deadline_ns, w.value if w is not None else None, m,
-                            engaged=d.sm.state.value == "teleop")
-                d.master.send_feedback(fb)
-                d.ch.feedback.publish(fb)
-                ticker.record_step(time.perf_counter_ns() - t0)
-        finally:
-            ticker.close()
-
-    return run
+async def run(p: FeedbackPorts) -> None:
+    try:
+        async for tick in p.ticker:
+            t0 = time.perf_counter_ns()
+            w = p.wrench.latest(p.wrench_max_age_s)
+            fb = p.springs(tick.deadline_ns, w.value if w is not None else None, p.master.peek(),
+                           engaged=p.state.peek() is State.TELEOP)
+            p.master_link.send_feedback(fb)
+            p.feedback.publish(fb)
+            p.ticker.record_step(time.perf_counter_ns() - t0)
+    finally:
+        p.ticker.close()

@@ -1,5 +1,5 @@
 """
-One-shot start-up actions once the control tasks run, queued to the arm-control task:
+One-shot start-up actions, queued to the arm-control task once the arm reports its state:
 
 * ``safety.auto_enable`` (simulated rig): enable; the operator still has to press the deadman;
 * ``ft_pipeline.calibrate_if_missing`` with no calibration on file: the calibration arc.
@@ -11,49 +11,46 @@ state machine sees any deadman press: the operator cannot engage ahead of the ar
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Awaitable, Callable
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import Any
 
 import structlog
 
-if TYPE_CHECKING:
-    from teleopd.app.daemon import Daemon
+from teleopd.core.messages import JointState
+from teleopd.pipeline.control.arm_cycle import Request
+from teleopd.runtime.channels import Bounded, Latest
 
 log = structlog.get_logger(__name__, task="startup")
 
 
-def make(d: Daemon) -> Callable[[], Awaitable[None]]:
-    async def run() -> None:
-        from teleopd.app.daemon import Request
+@dataclass(frozen=True)
+class StartupPorts:
+    auto_enable: bool
+    calibrate: bool                     # no calibration on file and calibrate_if_missing
+    joints: Latest[JointState]
+    requests: Bounded[Request]
+    wait_s: float = 10.0
 
-        want_cal = d.ft is not None and d.cfg.section("ft_pipeline").calibrate_if_missing
-        if not (d.root.safety.auto_enable or want_cal):
-            return
-        for _ in range(200):   # up to 10 s for the tasks to build their pipelines
-            ready = getattr(d, "law", None) is not None and d.ch.joints.latest(0.1) is not None
-            if want_cal:
-                ready = ready and getattr(d, "ft_pipeline", None) is not None
-            if ready:
-                break
-            await asyncio.sleep(0.05)
-        else:
-            log.error("startup_actions_skipped", reason="control tasks not ready in 10 s")
-            return
-        requests: list[tuple[str, dict[str, str]]] = []
-        if d.root.safety.auto_enable:
-            requests.append(("enable", {}))
-        if want_cal and d.ft_pipeline.calibration is None:  # type: ignore[attr-defined]
-            log.info("startup_calibration", reason="no F/T calibration on file")
-            requests.append(("calibrate", {"action": "start"}))
-        loop = asyncio.get_running_loop()
-        futures: list[tuple[str, asyncio.Future[dict[str, Any]]]] = []
-        for name, params in requests:
-            fut: asyncio.Future[dict[str, Any]] = loop.create_future()
-            d.ch.requests.put(Request(name, params, fut))
-            futures.append((name, fut))
-        for name, fut in futures:
-            res = await asyncio.wait_for(fut, 5.0)
-            if not res.get("ok"):
-                log.error("startup_request_refused", request=name, **res)
 
-    return run
+async def run(p: StartupPorts) -> None:
+    if not (p.auto_enable or p.calibrate):
+        return
+    try:
+        await asyncio.wait_for(p.joints.wait_next(), p.wait_s)
+    except TimeoutError:
+        log.error("startup_actions_skipped", reason=f"no joint state in {p.wait_s:g} s")
+        return
+    wanted: list[Request] = []
+    loop = asyncio.get_running_loop()
+    if p.auto_enable:
+        wanted.append(Request("enable", token=loop.create_future()))
+    if p.calibrate:
+        log.info("startup_calibration", reason="no F/T calibration on file")
+        wanted.append(Request("calibrate", {"action": "start"}, token=loop.create_future()))
+    for req in wanted:
+        p.requests.put(req)
+    for req in wanted:
+        assert isinstance(req.token, asyncio.Future)
+        res: dict[str, Any] = await asyncio.wait_for(req.token, 5.0)
+        if not res.get("ok"):
+            log.error("startup_request_refused", request=req.kind, **res)

@@ -7,30 +7,32 @@ the F/T chain additionally ignores a temperature older than ``ft_pipeline.temper
 from __future__ import annotations
 
 import time
-from collections.abc import Awaitable, Callable
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
-if TYPE_CHECKING:
-    from teleopd.app.daemon import Daemon
+from teleopd.core.messages import Temperature
+from teleopd.drivers.contracts.thermometer import ThermometerDriver
+from teleopd.runtime.channels import Latest
+from teleopd.runtime.ticker import Ticker
 
 
-def make(d: Daemon) -> Callable[[], Awaitable[None]]:
-    async def run() -> None:
-        th = d.thermometer
-        assert th is not None
-        ticker = d.ticker("thermometer", d.root.rates.thermometer_hz)
-        try:
-            async for _tick in ticker:
-                t0 = time.perf_counter_ns()
-                temp = th.read()
-                prev = d.ch.temperature.peek()
-                # the driver repeats its held value: publish only new samples (or a change of
-                # validity), so the channel's age is the age of the reading
-                if temp is not None and (prev is None or temp.seq != prev.seq
-                                         or temp.valid != prev.valid):
-                    d.ch.temperature.publish(temp)
-                ticker.record_step(time.perf_counter_ns() - t0)
-        finally:
-            ticker.close()
+@dataclass(frozen=True)
+class ThermometerPorts:
+    ticker: Ticker
+    thermometer: ThermometerDriver
+    temperature: Latest[Temperature]     # written here
 
-    return run
+
+async def run(p: ThermometerPorts) -> None:
+    try:
+        async for _tick in p.ticker:
+            t0 = time.perf_counter_ns()
+            temp = p.thermometer.read()
+            prev = p.temperature.peek()
+            # the driver repeats its held value: publish only new samples (or a change of
+            # validity), so the channel's age is the age of the reading
+            if temp is not None and (prev is None or temp.seq != prev.seq
+                                     or temp.valid != prev.valid):
+                p.temperature.publish(temp)
+            p.ticker.record_step(time.perf_counter_ns() - t0)
+    finally:
+        p.ticker.close()

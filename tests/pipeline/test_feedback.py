@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from teleopd.app.config import FeedbackConfig
+from teleopd.pipeline.control.feedback import FeedbackConfig
 from teleopd.core.messages import Frame, MasterState, Wrench
 from teleopd.pipeline.control.feedback import SpringMapper
 

@@ -11,18 +11,25 @@ through the same controller.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any, NamedTuple
 
-from teleopd.core.messages import JointCommand, JointState, MasterState
+from teleopd.core.frames import MasterSlaveFrames
+from teleopd.core.messages import JointCommand, JointState, MasterState, Vec6
+from teleopd.pipeline.control.joint_control import ControlConfig, ControlStep, JointController
+from teleopd.pipeline.control.mapping import MappingConfig, MasterSample, Telemapper
 from teleopd.pipeline.ft.arc import ArcRoutine, BiasHold
 from teleopd.pipeline.kinematics.ik import IkStatus
-from teleopd.pipeline.control.joint_control import ControlConfig, ControlStep, JointController
-from teleopd.pipeline.kinematics.powerball import KinematicsConfig, PowerballKinematics
-from teleopd.pipeline.control.mapping import MasterSample, MappingConfig, Telemapper
-from teleopd.runtime.channels import Aged
+from teleopd.pipeline.kinematics.powerball import PowerballKinematics
 
-if TYPE_CHECKING:
-    from teleopd.app.config import Config
+DriveLimits = tuple[Vec6, Vec6, Vec6, Vec6]
+"""(min position, max position, max velocity, max acceleration) as the drives report them."""
+
+
+class LawStep(NamedTuple):
+    """One tick of the law: the command, and why the rig must leave TELEOP (or None)."""
+
+    command: JointCommand
+    disengage: str | None
 
 
 def master_sample(m: MasterState) -> MasterSample:
@@ -43,18 +50,21 @@ class ArmLaw:
         self.ik_status: dict[str, int] = {s.name: 0 for s in IkStatus}
         self._sq_err = 0.0
         self._n_err = 0
-        self.disengage_request: str | None = None
 
     @classmethod
-    def from_config(cls, cfg: Config, drive_limits: Any, rate_hz: float) -> ArmLaw:
-        kcfg: KinematicsConfig = cfg.section("kinematics")
-        kin = PowerballKinematics(kcfg)
+    def build(cls, kin: PowerballKinematics, mapping: MappingConfig, control: ControlConfig,
+              drive_limits: DriveLimits | None, rate_hz: float,
+              frames: MasterSlaveFrames | None = None) -> ArmLaw:
+        """
+        The law for this rig: joint limits are the tighter of the kinematics config and what the
+        drives report; the controller runs at ``rate_hz`` (the arm task's one rate source).
+        """
         q_min, q_max = list(kin.q_min), list(kin.q_max)
         if drive_limits is not None:   # the tighter of config and what the drives report
             d_min, d_max = drive_limits[0], drive_limits[1]
             q_min = [max(a, b) for a, b in zip(q_min, d_min, strict=True)]
             q_max = [min(a, b) for a, b in zip(q_max, d_max, strict=True)]
-        ccfg: ControlConfig = cfg.section("control")
+        ccfg = control
         update: dict[str, Any] = {}
         if abs(ccfg.rate_hz - rate_hz) > 1e-9:
             update["rate_hz"] = rate_hz
@@ -65,8 +75,7 @@ class ArmLaw:
                 ccfg.max_acceleration, drive_limits[3], strict=True))
         if update:
             ccfg = ccfg.model_copy(update=update)
-        mcfg: MappingConfig = cfg.section("mapping")
-        return cls(kin, Telemapper(mcfg, q_min, q_max), JointController(ccfg, q_min, q_max))
+        return cls(kin, Telemapper(mapping, q_min, q_max, frames), JointController(ccfg, q_min, q_max))
 
     # -- clutch ----------------------------------------------------------------------------------
     def engage(self, master: MasterState, state: JointState) -> bool:
@@ -84,19 +93,27 @@ class ArmLaw:
         self.controller.resume()
 
     # -- per tick --------------------------------------------------------------------------------
-    def step(self, t_ns: int, master: Aged[MasterState] | None, joints: Aged[JointState] | None,
-             moving_allowed: bool) -> JointCommand:
+    def step(self, t_ns: int, master: MasterState | None, master_age_s: float,
+             state: JointState | None, moving_allowed: bool) -> LawStep:
+        """
+        Args:
+            t_ns: tick time (monotonic ns).
+            master: the fresh master sample, or None (stale or missing).
+            master_age_s: its age (s), for the controller's staleness handling.
+            state: the fresh joint state, or None.
+            moving_allowed: the state machine's word for this tick.
+        """
         target: tuple[float, ...] | None = None
         age = 0.0
-        state = joints.value if joints is not None else None
+        disengage: str | None = None
         if self.routine is not None and self.routine.active:
             if moving_allowed and state is not None:
                 target = self.routine.target(t_ns * 1e-9, state.position)
             else:
                 self.routine.abort("stopped by the state machine")
         elif moving_allowed and master is not None and state is not None:
-            st = self.mapper(master_sample(master.value))
-            age = master.age_s
+            st = self.mapper(master_sample(master))
+            age = master_age_s
             if st is not None and st.q is not None:
                 target = st.q
             elif st is not None and st.pose is not None:
@@ -107,8 +124,8 @@ class ArmLaw:
                     # last good target and ask the state machine to disengage; re-engaging
                     # captures a new clutch offset, so the operator continues without a jump.
                     target = self._seed
-                    self.disengage_request = (f"IK branch change refused ({r.step_rad:.2f} rad "
-                                              "step): release and press the deadman")
+                    disengage = (f"IK branch change refused ({r.step_rad:.2f} rad step): "
+                                 "release and press the deadman")
                 elif r.status is not IkStatus.INVALID_INPUT:
                     target = r.q
                     self._seed = r.q
@@ -126,7 +143,7 @@ class ArmLaw:
             e = max(abs(x) for x in out.error)
             self._sq_err += e * e
             self._n_err += 1
-        return out.command
+        return LawStep(out.command, disengage)
 
     def sent(self, cmd: JointCommand) -> None:
         self.controller.sent(cmd)

@@ -7,27 +7,48 @@ comfortable (Table 4.2) values per axis; below the minimum the axis is free; abo
 it saturates.  The spring set-point is offset along the force by F/k (so the operator feels the
 force at the current pose) plus the thesis's rest offset.  No wrench (stale or missing) gives
 zero stiffness: the operator never feels an old contact.
+
+The BASE-frame wrench is expressed in MASTER_BASE through the same ``MasterSlaveFrames`` the
+telemapping uses (core/frames.py), so the springs push along the master's axes.
 """
 
 from __future__ import annotations
 
 import math
 
-from teleopd.core.messages import Feedback, MasterState, Wrench
+import pydantic
 
-ZERO6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+from teleopd.core.frames import MasterSlaveFrames
+from teleopd.core.messages import Feedback, MasterState, Vec6, Wrench
+
+ZERO6: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+class FeedbackConfig(pydantic.BaseModel):
+    """``[feedback]``: force -> virtual spring mapping (thesis 4.3.1, Tables 4.1/4.2)."""
+
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+
+    force_min_n: float = 8.0       # slave force mapped to the minimum perceivable stiffness
+    force_max_n: float = 50.0      # slave force mapped to the maximum comfortable stiffness
+    stiffness_min: tuple[float, float, float, float, float, float] = (825, 790, 890, 5, 11, 14)
+    stiffness_max: tuple[float, float, float, float, float, float] = (2485, 2430, 2530, 18, 46, 37)
+    torque_min_nm: float = 0.8
+    torque_max_nm: float = 5.0
+    rest_offset_m: float = 0.010   # spring rest offset, linear (thesis 4.2.3)
+    rest_offset_rad: float = 0.1   # torsion
 
 
 class SpringMapper:
-    def __init__(self, cfg: object) -> None:
-        c = cfg
-        self._fmin = c.force_min_n  # type: ignore[attr-defined]
-        self._fmax = c.force_max_n  # type: ignore[attr-defined]
-        self._tmin = c.torque_min_nm  # type: ignore[attr-defined]
-        self._tmax = c.torque_max_nm  # type: ignore[attr-defined]
-        self._kmin = tuple(c.stiffness_min)  # type: ignore[attr-defined]
-        self._kmax = tuple(c.stiffness_max)  # type: ignore[attr-defined]
-        self._rest = (c.rest_offset_m,) * 3 + (c.rest_offset_rad,) * 3  # type: ignore[attr-defined]
+    def __init__(self, cfg: FeedbackConfig, frames: MasterSlaveFrames | None = None) -> None:
+        self._fmin = cfg.force_min_n
+        self._fmax = cfg.force_max_n
+        self._tmin = cfg.torque_min_nm
+        self._tmax = cfg.torque_max_nm
+        self._kmin = tuple(cfg.stiffness_min)
+        self._kmax = tuple(cfg.stiffness_max)
+        self._rest = (cfg.rest_offset_m,) * 3 + (cfg.rest_offset_rad,) * 3
+        self.frames = frames if frames is not None else MasterSlaveFrames()
         self._seq = 0
 
     def stiffness(self, value: float, axis: int) -> float:
@@ -47,10 +68,14 @@ class SpringMapper:
             return Feedback(t_ns=t_ns, seq=self._seq, stiffness=ZERO6, offset=ZERO6,
                             mode="off" if wrench is None else "free", echo_seq=echo,
                             echo_t_ns=echo_t)
-        vals = (*wrench.force, *wrench.torque)
-        k = tuple(self.stiffness(v, i) for i, v in enumerate(vals))
-        off = tuple((math.copysign(abs(vals[i]) / k[i] + self._rest[i], vals[i]) if k[i] > 0 else 0.0)
-                    for i in range(6))
+        f = self.frames.contact_to_master(wrench.force)
+        t = self.frames.torque_to_master(wrench.torque)
+        vals = (f[0], f[1], f[2], t[0], t[1], t[2])
+        k0, k1, k2, k3, k4, k5 = (self.stiffness(v, i) for i, v in enumerate(vals))
+        k: Vec6 = (k0, k1, k2, k3, k4, k5)
+        o0, o1, o2, o3, o4, o5 = (
+            (math.copysign(abs(vals[i]) / k[i] + self._rest[i], vals[i]) if k[i] > 0 else 0.0)
+            for i in range(6))
         mode = "contact" if any(x > 0 for x in k) else "free"
-        return Feedback(t_ns=t_ns, seq=self._seq, stiffness=k, offset=off,  # type: ignore[arg-type]
+        return Feedback(t_ns=t_ns, seq=self._seq, stiffness=k, offset=(o0, o1, o2, o3, o4, o5),
                         mode=mode, echo_seq=echo, echo_t_ns=echo_t)

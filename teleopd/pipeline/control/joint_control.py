@@ -26,7 +26,7 @@ from typing import Literal
 
 import pydantic
 
-from teleopd.core.messages import CommandMode, JointCommand, JointState, Vec6
+from teleopd.core.messages import CommandMode, JointCommand, JointState, Vec6, vec6
 from teleopd.pipeline.control.limiter import JointLimits, Limiter
 from teleopd.pipeline.control.pd import PD
 
@@ -244,6 +244,6 @@ class JointController:
     def _out(self, t_ns: int, v: tuple[float, ...], err: tuple[float, ...],
              at_v: tuple[bool, ...], at_p: tuple[bool, ...], fallback: bool) -> ControlStep:
         self._seq += 1
-        cmd = JointCommand(t_ns=t_ns, seq=self._seq, velocity=v,  # type: ignore[arg-type]
+        cmd = JointCommand(t_ns=t_ns, seq=self._seq, velocity=vec6(v),
                            mode=CommandMode.VELOCITY)
         return ControlStep(cmd, err, at_v, at_p, self.holding, self.hold_reason, fallback)

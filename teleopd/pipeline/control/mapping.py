@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from teleopd.core.frames import MasterSlaveFrames
 from teleopd.pipeline.kinematics.ik import rotation_angle
 from teleopd.pipeline.kinematics.powerball import TransformConfig
 
@@ -30,6 +31,7 @@ __all__ = [
     "MasterSample",
     "SlaveTarget",
     "Telemapper",
+    "frames_of",
     "quat_to_matrix",
 ]
 
@@ -82,9 +84,9 @@ class JointMapConfig(BaseModel):
     locked_master_joint: int = 3
     """iiwa joint held fixed by the master controller (thesis Fig. 2.1); never mapped."""
     sign: tuple[float, float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, -1.0, 1.0)
-    offset: tuple[float, float, float, float, float, float] = (0.0,) * 6  # type: ignore[assignment]
+    offset: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     """rad, added after scaling."""
-    scale: tuple[float, float, float, float, float, float] = (1.0,) * 6  # type: ignore[assignment]
+    scale: tuple[float, float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 
     @model_validator(mode="after")
     def _check(self) -> JointMapConfig:
@@ -110,9 +112,9 @@ class CartesianMapConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     master_origin_m: tuple[float, float, float] = (0.0, 0.0, 0.510)
     slave_origin_m: tuple[float, float, float] = (0.0, 0.0, 0.205)
-    scale: tuple[float, float, float] = tuple(  # type: ignore[assignment]
-        s / m for s, m in zip(SLAVE_REACH_M, MASTER_REACH_M, strict=True)
-    )
+    scale: tuple[float, float, float] = (SLAVE_REACH_M[0] / MASTER_REACH_M[0],
+                                         SLAVE_REACH_M[1] / MASTER_REACH_M[1],
+                                         SLAVE_REACH_M[2] / MASTER_REACH_M[2])
     master_to_slave: TransformConfig = TransformConfig()
     """Rotation (rpy) of the master base axes as seen in the slave base frame; xyz unused."""
     ee_alignment: TransformConfig = TransformConfig()
@@ -123,6 +125,16 @@ class CartesianMapConfig(BaseModel):
         if any(not (math.isfinite(s) and s > 0.0) for s in self.scale):
             raise ValueError(f"mapping.cartesian.scale: {self.scale}: each must be > 0")
         return self
+
+
+def frames_of(config: CartesianMapConfig) -> MasterSlaveFrames:
+    """The master<->slave geometry of a Cartesian map (shared with the force feedback)."""
+    r = config.master_to_slave.matrix()
+    rot = ((float(r[0, 0]), float(r[0, 1]), float(r[0, 2])),
+           (float(r[1, 0]), float(r[1, 1]), float(r[1, 2])),
+           (float(r[2, 0]), float(r[2, 1]), float(r[2, 2])))
+    return MasterSlaveFrames(rotation=rot, scale=config.scale, master_origin_m=config.master_origin_m,
+                             slave_origin_m=config.slave_origin_m)
 
 
 class _TooFar(Exception):
@@ -192,12 +204,13 @@ class CartesianMapper:
     Absolute task-space map: master EE pose -> slave tool pose (4x4, slave base frame).
     """
 
-    def __init__(self, config: CartesianMapConfig) -> None:
-        self._r_ms = config.master_to_slave.matrix()[:3, :3]
+    def __init__(self, config: CartesianMapConfig, frames: MasterSlaveFrames | None = None) -> None:
+        self.frames = frames if frames is not None else frames_of(config)
+        self._r_ms = np.array(self.frames.rotation)
         self._r_ee = config.ee_alignment.matrix()[:3, :3]
-        self._scale = np.array(config.scale)
-        self._mo = np.array(config.master_origin_m)
-        self._so = np.array(config.slave_origin_m)
+        self._scale = np.array(self.frames.scale)
+        self._mo = np.array(self.frames.master_origin_m)
+        self._so = np.array(self.frames.slave_origin_m)
 
     def rotate(self, r_master: NDArray[np.float64]) -> NDArray[np.float64]:
         """
@@ -237,15 +250,19 @@ class Telemapper:
         config: MappingConfig,
         q_min: Sequence[float] | None = None,
         q_max: Sequence[float] | None = None,
+        frames: MasterSlaveFrames | None = None,
     ) -> None:
         """
         Args:
             config: the ``[mapping]`` table.
             q_min, q_max: slave joint limits for clipping joint-mode targets (rad), optional.
+            frames: the master<->slave geometry (default: from ``config.cartesian``); the
+                force feedback must be handed the same object.
         """
         self.config = config
         self._joint = JointMapper(config.joint)
-        self._cart = CartesianMapper(config.cartesian)
+        self._cart = CartesianMapper(config.cartesian, frames)
+        self.frames = self._cart.frames
         self._lo = tuple(q_min) if q_min is not None else None
         self._hi = tuple(q_max) if q_max is not None else None
         self.rejected = 0

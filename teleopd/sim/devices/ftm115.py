@@ -183,9 +183,9 @@ class Ftm115Simulator:
     def wrench_to_gauges(self, wrench: Sequence[float] | np.ndarray) -> tuple[codec.Gauges, bool]:
         """Gauges the sensor reports for a wrench (N, N·m, SENSOR); True when saturated."""
         raw = self._inverse @ np.asarray(wrench, dtype=float)
-        g = tuple(codec.clamp_int16(float(v)) for v in raw)
+        g0, g1, g2, g3, g4, g5 = (codec.clamp_int16(float(v)) for v in raw)
         sat = bool(np.any(np.abs(raw) > codec.INT16_MAX - 0.5))
-        return g, sat  # type: ignore[return-value]
+        return (g0, g1, g2, g3, g4, g5), sat
 
     # -- thread ------------------------------------------------------------------------------------
     def _run(self) -> None:

@@ -177,7 +177,7 @@ class SmpNodes:
                  smp.ConfigParam.MAX_VEL: c.max_vel_rad_s[j], smp.ConfigParam.MAX_ACC: c.max_acc_rad_s2[j]}
         if param == smp.ConfigParam.MAX_CUR:
             return c.max_cur_ma
-        value = table.get(param)  # type: ignore[call-overload]
+        value = next((v for k, v in table.items() if k == param), None)
         if value is None:
             return None
         if c.float_units:   # the same number in degrees, as the float32 bit pattern (int32 LE)
