@@ -98,8 +98,9 @@ class TestDaemonEndToEnd:
         st = daemon.wait_status(lambda s: s["daemon"]["state"] == "teleop", 60.0, "teleop")
         assert (daemon.state / "ft_calibration.json").exists(), daemon.log.read_text()[-4000:]
         tasks = st["tasks"]
-        for name in ("arm_control", "ft", "thermometer", "feedback"):
+        for name in ("arm_control", "ft", "thermometer"):
             assert name in tasks, name
+        assert st["feedback"]["sent"] > 0 and st["feedback"]["mode"] in ("free", "contact")
         assert tasks["arm_control"]["rate_hz"] == 250.0
         assert tasks["arm_control"]["actual_hz"] > 150.0
         assert tasks["arm_control"]["lateness_us"]["p99"] > 0.0

@@ -52,6 +52,7 @@ class RatesConfig(_Strict):
     arm_hz: float = pydantic.Field(250.0, gt=0, le=1000)
     ft_hz: float = pydantic.Field(500.0, gt=0, le=1000)
     thermometer_hz: float = pydantic.Field(100.0, gt=0, le=1000)
+    # feedback follows every new wrench (the F/T rate); without one it is still sent this often
     feedback_hz: float = pydantic.Field(100.0, gt=0, le=1000)
     status_period_s: float = pydantic.Field(1.0, gt=0)
     ticker_backend: Literal["auto", "timerfd", "sleep"] = "auto"

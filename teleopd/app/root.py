@@ -273,9 +273,9 @@ async def _stages(b: _Builder) -> AsyncIterator[None]:
             wrench=ch.wrench, ft_raw=ch.ft_raw, has_calibration=ch.has_calibration)
         rig.tasks.append(("ft", lambda: ft_acquisition.run(ft_ports)))
         fb_ports = feedback.FeedbackPorts(
-            ticker=ticker("feedback", root.rates.feedback_hz),
             springs=SpringMapper(root.feedback, frames), master_link=master,
-            wrench_max_age_s=root.safety.wrench_max_age_s, wrench=ch.wrench, master=ch.master,
+            wrench_max_age_s=root.safety.wrench_max_age_s,
+            max_interval_s=1.0 / root.rates.feedback_hz, wrench=ch.wrench, master=ch.master,
             state=ch.state, feedback=ch.feedback)
         rig.tasks.append(("feedback", lambda: feedback.run(fb_ports)))
     st_ports = startup.StartupPorts(auto_enable=root.safety.auto_enable, calibrate=calibrate,

@@ -68,8 +68,15 @@ class StatusView:
             "tasks": {n: t.stats().as_dict() for n, t in self.tickers.items()},
             "devices": devices,
             "control": self.control_figures(),
+            "feedback": self._feedback(),
             "faults": faults,
         }
+
+    def _feedback(self) -> dict[str, Any]:
+        """The springs last sent to the master (sent on every new wrench, see tasks/feedback)."""
+        fb = self.feedback.peek()
+        return {"sent": self.feedback.published, "mode": fb.mode if fb is not None else None,
+                "stiffness": list(fb.stiffness) if fb is not None else None}
 
     def summary(self) -> dict[str, Any]:
         """The figures of the periodic status line."""

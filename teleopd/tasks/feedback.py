@@ -1,11 +1,15 @@
 """
-Force feedback at 100 Hz: newest base-frame contact wrench -> virtual springs -> master.
+Force feedback: each new base-frame contact wrench -> virtual springs -> master, at once.
 
-A stale wrench sends zero stiffness ("off"), never the last value.
+Event-driven rather than on its own deadline (which added up to a whole period of latency): the
+task wakes when the F/T task publishes a wrench and sends the springs in the same loop pass.
+Without a new wrench it still sends every ``max_interval_s`` so the master always hears from
+the daemon; a stale wrench sends zero stiffness ("off"), never the last value.
 """
 
 from __future__ import annotations
 
+import asyncio
 import time
 from dataclasses import dataclass
 
@@ -14,30 +18,34 @@ from teleopd.drivers.contracts.master import MasterLink
 from teleopd.pipeline.control.feedback import SpringMapper
 from teleopd.pipeline.control.teleop_state import State
 from teleopd.runtime.channels import Cell, Latest
-from teleopd.runtime.ticker import Ticker
 
 
 @dataclass(frozen=True)
 class FeedbackPorts:
-    ticker: Ticker
     springs: SpringMapper
     master_link: MasterLink
     wrench_max_age_s: float
+    max_interval_s: float                # send at least this often (1 / rates.feedback_hz)
     wrench: Latest[Wrench]
     master: Latest[MasterState]
-    state: Cell[State]                 # the cycle's state (arm-control task)
+    state: Cell[State]                   # the cycle's state (arm-control task)
     feedback: Latest[Feedback]           # written here
 
 
 async def run(p: FeedbackPorts) -> None:
-    try:
-        async for tick in p.ticker:
-            t0 = time.perf_counter_ns()
-            w = p.wrench.latest(p.wrench_max_age_s)
-            fb = p.springs(tick.deadline_ns, w.value if w is not None else None, p.master.peek(),
-                           engaged=p.state.peek() is State.TELEOP)
-            p.master_link.send_feedback(fb)
-            p.feedback.publish(fb)
-            p.ticker.record_step(time.perf_counter_ns() - t0)
-    finally:
-        p.ticker.close()
+    last: Wrench | None = None
+    while True:
+        if p.wrench.peek() is last:      # nothing new yet: wait for the F/T task (or the period)
+            # asyncio.timeout, not wait_for: 3.11's wait_for can swallow a cancellation that
+            # arrives as the inner wait completes (here: at the F/T rate), hanging shutdown
+            try:
+                async with asyncio.timeout(p.max_interval_s):
+                    await p.wrench.wait_next()
+            except TimeoutError:
+                pass
+        w = p.wrench.latest(p.wrench_max_age_s)
+        last = p.wrench.peek()
+        fb = p.springs(time.monotonic_ns(), w.value if w is not None else None, p.master.peek(),
+                       engaged=p.state.peek() is State.TELEOP)
+        p.master_link.send_feedback(fb)
+        p.feedback.publish(fb)

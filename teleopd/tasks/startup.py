@@ -36,7 +36,8 @@ async def run(p: StartupPorts) -> None:
     if not (p.auto_enable or p.calibrate):
         return
     try:
-        await asyncio.wait_for(p.joints.wait_next(), p.wait_s)
+        async with asyncio.timeout(p.wait_s):
+            await p.joints.wait_next()
     except TimeoutError:
         log.error("startup_actions_skipped", reason=f"no joint state in {p.wait_s:g} s")
         return
@@ -51,6 +52,7 @@ async def run(p: StartupPorts) -> None:
         p.requests.put(req)
     for req in wanted:
         assert isinstance(req.token, asyncio.Future)
-        res: dict[str, Any] = await asyncio.wait_for(req.token, 5.0)
+        async with asyncio.timeout(5.0):
+            res: dict[str, Any] = await req.token
         if not res.get("ok"):
             log.error("startup_request_refused", request=req.kind, **res)

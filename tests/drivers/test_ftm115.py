@@ -526,7 +526,7 @@ def warm_up_scenario(arc_points: int = 17) -> tuple[list[float], list[float], fl
     bench/bench_ft_devices.py.
     """
     compensation = pytest.importorskip("teleopd.pipeline.ft.compensation")
-    gravity_fit = pytest.importorskip("teleopd.pipeline.ft.fit")
+    fit = pytest.importorskip("teleopd.pipeline.ft.fit")
     ft_calibration = pytest.importorskip("teleopd.pipeline.ft.conversion")
     from teleopd.drivers.arduino_ds18b20.driver import ArduinoDs18b20, ArduinoDs18b20Config
     from teleopd.pipeline.kinematics.powerball import fk
@@ -579,11 +579,11 @@ def warm_up_scenario(arc_points: int = 17) -> tuple[list[float], list[float], fl
             model.set_temperature_offset(dt)
             t = await temperature()
             heat.append(((await arc(conv))[0], t))
-        thermal = gravity_fit.fit_thermal_arcs(heat)
+        thermal = fit.fit_thermal_arcs(heat)
         model.set_temperature_offset(0.0)
         t_cal = await temperature()
         samples, rots = await arc(conv)
-        cal = gravity_fit.fit_arc(samples, temperature_c=t_cal, rotations=rots, tool="sim",
+        cal = fit.fit_arc(samples, temperature_c=t_cal, rotations=rots, tool="sim",
                                   created_at=datetime.now(UTC))
         cal = cal.model_copy(update={"thermal": thermal})
         with_model = compensation.Compensation(cal)

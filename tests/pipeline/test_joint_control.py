@@ -279,3 +279,16 @@ class TestThesisLaw:
             u = law((e,) * 6)[0]
             assert abs(u) <= 0.5 and abs(u - prev) <= 0.04 + 1e-15
             prev = u
+
+
+class TestPerJointAcceleration:
+    def test_defaults_are_per_joint_below_the_trip(self) -> None:
+        """Each joint gets its own Table 2.3 acceleration, a margin below where it trips (the
+        simulator's thresholds), not joint 1's 4 rad/s² everywhere."""
+        from teleopd.sim.devices.powerball_smp import PowerballSimConfig
+
+        trip = PowerballSimConfig().max_acc_rad_s2
+        acc = ControlConfig().max_acceleration
+        assert all(a < t for a, t in zip(acc, trip, strict=True)), (acc, trip)
+        assert all(a >= 0.85 * t for a, t in zip(acc, trip, strict=True)), (acc, trip)
+        assert acc[5] > 4 * acc[0] * 0.99   # the wrist is much faster than the base joint

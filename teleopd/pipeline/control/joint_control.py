@@ -34,6 +34,12 @@ _ZERO6: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 _STREAM_GAP_S = 0.1   # target samples further apart than this give no velocity estimate
 
 
+TRIP_ACCELERATION: Vec6 = (4.0, 6.0, 6.0, 10.0, 10.0, 20.0)
+"""rad/s²: thesis Table 2.3's per-joint acceleration limits (per 10 ms ×100); beyond, a joint trips."""
+ACCEL_MARGIN = 0.9
+"""Commanded accelerations stay this fraction of the trip thresholds."""
+
+
 class ControlConfig(pydantic.BaseModel):
     """Arm-control law and limits (``[control]``); SI units, sources in the comments."""
 
@@ -50,10 +56,11 @@ class ControlConfig(pydantic.BaseModel):
     # Velocity limits: thesis Table 2.3 (rad/s; its "relative" units with a 1 rad/s max, and
     # exactly the saturation values of the P5D0 log).  Exceeding them trips the joint.
     max_velocity: Vec6 = (0.45, 0.5, 0.5, 0.6, 0.8, 1.0)
-    # Acceleration: the thesis log's 0.04 rad/s per 10 ms cycle = 4 rad/s² on every joint; it
-    # ran on the real arm without a trip and is <= every Table 2.3 per-step limit (0.04..0.2 per
-    # 10 ms) = the simulator's trip thresholds.  (CRF used 1.2, a supply-limited arm ~0.4.)
-    max_acceleration: Vec6 = (4.0,) * 6       # rad/s²
+    # Acceleration, per joint: thesis Table 2.3's relative accelerations are per joint (0.04,
+    # 0.06, 0.06, 0.1, 0.1, 0.2 rad/s per 10 ms = 4, 6, 6, 10, 10, 20 rad/s², the joints' trip
+    # thresholds and the simulator's), kept ACCEL_MARGIN below them.  (CRF used 1.2 on every
+    # joint; a supply-limited arm ~0.4: lower them in config for such an arm.)
+    max_acceleration: Vec6 = vec6(a * ACCEL_MARGIN for a in TRIP_ACCELERATION)   # rad/s²
     # Jerk: not a trip limit; smooths the F/T signal (thesis §2.6 vibration).  0 -> 4 rad/s²
     # in 20 ms (5 cycles at 250 Hz).
     max_jerk: Vec6 = (200.0,) * 6             # rad/s³
