@@ -165,6 +165,9 @@ def validate(data: dict[str, Any], source: str = "<config>") -> Config:
     if root.sim is None and root.safety.auto_enable:
         raise ConfigError(f"{source}: safety.auto_enable = true: only allowed on the simulated "
                           "rig ([sim]); on a real arm the operator enables with teleopctl")
+    if root.sim is not None and root.sim.own_process and root.arm.driver == "sim-arm":
+        raise ConfigError(f"{source}: arm.driver = 'sim-arm' needs the simulator in the daemon's "
+                          "process: set sim.own_process = false, or use schunk-powerball-smp")
     for key, sec in root.drivers().items():
         try:
             cls = registry.load_class(sec.driver, key)

@@ -14,6 +14,8 @@ the simulator.
 from __future__ import annotations
 
 import asyncio
+import shutil
+import tempfile
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import AbstractAsyncContextManager, AsyncExitStack, asynccontextmanager
@@ -52,10 +54,15 @@ from teleopd.runtime.notify import SystemdNotifier
 from teleopd.runtime.ticker import Ticker
 from teleopd.services.admin.handlers import register_admin
 from teleopd.services.admin.transport import AdminService, StreamPublisher
-from teleopd.services.calibration.procedure import CalibrationPorts, CalibrationService
+from teleopd.services.calibration.procedure import (
+    CalibrationPorts,
+    CalibrationService,
+    FitSettings,
+)
 from teleopd.services.calibration.store import calibration_path, load_or_none
 from teleopd.services.status import StatusView
-from teleopd.sim.operator import SimulatedOperator
+from teleopd.sim.operator import OperatorProcess, SimulatedOperator
+from teleopd.sim.process import SimProcess
 from teleopd.sim.rig import SIM_RIG, SimRig, resolve_options
 from teleopd.tasks import arm_control, feedback, ft_acquisition, startup, status, thermometer
 from teleopd.transport.zenoh_link import close_session, open_session
@@ -100,8 +107,8 @@ class Rig:
     notifier: SystemdNotifier
     cycle: ArmCycle | None = None
     status: StatusView | None = None
-    sim: SimRig | None = None                    # the simulated rig, when configured
-    operator: SimulatedOperator | None = None    # its scripted operator
+    sim: SimRig | SimProcess | None = None       # the simulated rig (in-process or its own)
+    operator: SimulatedOperator | OperatorProcess | None = None   # its scripted operator
 
     @property
     def arm(self) -> ArmDriver | None:
@@ -157,6 +164,7 @@ class _Builder:
     cfg: Config
     rig: Rig
     budget: _Budget
+    run_dir: Path | None = None    # sockets of the simulator processes (short: AF_UNIX paths)
 
 
 # -- set-up steps, in order ------------------------------------------------------------------------
@@ -166,13 +174,28 @@ async def _simulators(b: _Builder) -> AsyncIterator[None]:
     if sim_cfg is None:
         yield
         return
-    sim = b.rig.sim = SimRig(sim_cfg)
-    b.rig.resources[SIM_RIG] = sim
-    sim.start()
+    if sim_cfg.own_process or sim_cfg.operator.own_process:
+        b.run_dir = Path(tempfile.mkdtemp(prefix="teleopd-sim-"))
     try:
-        yield
+        if sim_cfg.own_process:
+            assert b.run_dir is not None
+            proc = b.rig.sim = await SimProcess.start(sim_cfg, b.run_dir, sim_cfg.realtime)
+            log.info("simulator_process_started", pid=proc.pid, endpoints=dict(proc.endpoints))
+            try:
+                yield
+            finally:
+                await proc.stop(b.budget.left())
+        else:
+            sim = b.rig.sim = SimRig(sim_cfg)
+            b.rig.resources[SIM_RIG] = sim
+            sim.start()
+            try:
+                yield
+            finally:
+                await asyncio.to_thread(sim.stop)
     finally:
-        await asyncio.to_thread(sim.stop)
+        if b.run_dir is not None:
+            shutil.rmtree(b.run_dir, ignore_errors=True)
 
 
 @asynccontextmanager
@@ -298,11 +321,14 @@ async def _services(b: _Builder) -> AsyncIterator[None]:
     calibration: CalibrationService | None = None
     if rig.ft is not None:
         calibration = CalibrationService(CalibrationPorts(
-            arcs=ch.arcs, results=ch.internal, calibration=ch.calibration, arc=root.calibration,
-            compensation=root.ft_pipeline.compensation, state_dir=Path(root.state_dir).expanduser(),
-            calibration_file=calibration_path(root.state_dir, root.ft_pipeline.calibration_file),
-            tool=(f"sim tool {root.sim.model.tool_mass_kg} kg" if root.sim is not None
-                  else "configured tool")))
+            arcs=ch.arcs, results=ch.internal, calibration=ch.calibration,
+            settings=FitSettings(
+                arc=root.calibration, compensation=root.ft_pipeline.compensation,
+                state_dir=Path(root.state_dir).expanduser(),
+                calibration_file=calibration_path(root.state_dir,
+                                                  root.ft_pipeline.calibration_file),
+                tool=(f"sim tool {root.sim.model.tool_mass_kg} kg" if root.sim is not None
+                      else "configured tool"))))
         rig.tasks.append(("calibration", calibration.run))
     admin = AdminService(session, root.zenoh.prefix, asyncio.get_running_loop())
     stream = StreamPublisher(session, root.zenoh.prefix, "status", max_rate_hz=2)
@@ -338,9 +364,21 @@ async def _operator(b: _Builder) -> AsyncIterator[None]:
         return
     zcfg = b.cfg.root.zenoh
     op = sim_cfg.operator
+    client = zcfg.model_copy(update={"listen": (), "connect": zcfg.listen})
+    if op.own_process:
+        assert b.run_dir is not None   # made by _simulators
+        proc = b.rig.operator = await OperatorProcess.start(
+            client, b.run_dir, op.realtime, prefix=zcfg.prefix, script=op.script,
+            rate_hz=op.rate_hz, start_delay_s=op.start_delay_s)
+        log.info("operator_process_started", pid=proc.pid, script=op.script)
+        try:
+            yield
+        finally:
+            await proc.stop(b.budget.left())
+        return
     operator = b.rig.operator = SimulatedOperator(
-        zcfg.model_copy(update={"listen": (), "connect": zcfg.listen}), zcfg.prefix,
-        script=op.script, rate_hz=op.rate_hz, start_delay_s=op.start_delay_s)
+        client, zcfg.prefix, script=op.script, rate_hz=op.rate_hz,
+        start_delay_s=op.start_delay_s)
     operator.start()
     try:
         yield

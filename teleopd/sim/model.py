@@ -154,7 +154,12 @@ class RigModel:
     # -- observation -------------------------------------------------------------------------
     @property
     def t_s(self) -> float:
+        """Model time the state was last integrated to."""
         return self._t - self._t0
+
+    def clock_s(self) -> float:
+        """Model time now, without integrating (cheap: for scheduling, not for physics)."""
+        return self._clock() - self._t0
 
     def temperature_c(self) -> float:
         with self._lock:

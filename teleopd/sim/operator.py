@@ -11,6 +11,15 @@ Timing: its own thread with absolute deadlines (``next += period``; missed slots
 counted), no asyncio, so it runs the same inside the daemon or standalone::
 
     python -m teleopd.sim.operator --connect tcp/127.0.0.1:7447 --prefix teleopd/sim
+
+Own process (``OperatorProcess``, so its thread never competes for the daemon's GIL):
+``python -m teleopd.sim.operator --spec <spec.json>`` runs it as a child of the daemon
+(``teleopd.sim.child``: ready line, then a JSON RPC on stdin/stdout with the target
+``"operator"``: ``OPERATOR_METHODS``).  Spec::
+
+    {"zenoh": <ZenohConfig JSON>, "prefix": "teleopd/sim" | null, "script": "demo",
+     "rate_hz": 200.0, "start_delay_s": 1.0, "realtime": <RealtimeConfig JSON> | null,
+     "log_level": "info"}
 """
 
 from __future__ import annotations
@@ -20,8 +29,10 @@ import math
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import structlog
 import zenoh
@@ -33,6 +44,15 @@ from teleopd.core.wire import (
     WireError,
     decode_feedback,
     encode_master_state,
+)
+from teleopd.runtime.gc_tuning import RealtimeConfig
+from teleopd.sim.child import (
+    ChildProcess,
+    ChildService,
+    RemoteProxy,
+    bind_methods,
+    child_main,
+    write_spec,
 )
 from teleopd.transport.zenoh_link import ZenohConfig, close_session, open_session, validate_prefix
 
@@ -125,10 +145,7 @@ class SimulatedOperator:
 
     def __init__(self, zenoh_cfg: ZenohConfig, prefix: str | None = None, script: str = "demo",
                  rate_hz: float = 200.0, start_delay_s: float = 1.0) -> None:
-        if script not in SCRIPTS:
-            raise ValueError(f"unknown operator script {script!r}; known: {', '.join(SCRIPTS)}")
-        if not 0 < rate_hz <= 1000:
-            raise ValueError("rate_hz must be in (0, 1000]")
+        check_script(script, rate_hz)
         self.zenoh_cfg = zenoh_cfg
         self.prefix = validate_prefix(prefix or zenoh_cfg.prefix)
         self.script = SCRIPTS[script]
@@ -207,6 +224,14 @@ class SimulatedOperator:
             return self._deadman_override
         return time.monotonic() - self._t0 >= self.start_delay_s
 
+    def stats(self) -> dict[str, Any]:
+        """Counters and switches (what a test or the status of an operator child shows)."""
+        return {"prefix": self.prefix, "seq": self.seq, "published": self.published,
+                "missed": self.missed, "feedback_count": self.feedback_count,
+                "feedback_errors": self.feedback_errors, "last_rtt_ns": self.last_rtt_ns,
+                "deadman": self.deadman, "deadman_override": self._deadman_override,
+                "frozen": self._frozen, "token": self._token is not None}
+
     # -- thread --------------------------------------------------------------------------
     def sample(self, t_script: float) -> MasterStateWire:
         """The wire sample the script gives at ``t_script`` seconds (also used by tests)."""
@@ -256,8 +281,116 @@ class SimulatedOperator:
             self.last_rtt_ns = now - fb.echo_t_ns
 
 
+def check_script(script: str, rate_hz: float) -> None:
+    """``ValueError`` for an unknown script or a rate outside (0, 1000] Hz."""
+    if script not in SCRIPTS:
+        raise ValueError(f"unknown operator script {script!r}; known: {', '.join(SCRIPTS)}")
+    if not 0 < rate_hz <= 1000:
+        raise ValueError("rate_hz must be in (0, 1000]")
+
+
+# -- the operator in its own process -----------------------------------------------------------------
+OPERATOR_TARGET = "operator"
+OPERATOR_METHODS: tuple[str, ...] = ("set_deadman", "freeze", "drop_token", "stats", "sample")
+"""``SimulatedOperator`` methods callable over RPC."""
+
+SPEC_FILE = "operator.json"
+
+
+def start_operator(spec: Mapping[str, Any]) -> ChildService:
+    """The operator child's service: a ``SimulatedOperator`` publishing on its own session."""
+    prefix = spec.get("prefix")
+    op = SimulatedOperator(ZenohConfig.model_validate(spec["zenoh"]),
+                           str(prefix) if prefix is not None else None,
+                           script=str(spec.get("script", "demo")),
+                           rate_hz=float(spec.get("rate_hz", 200.0)),
+                           start_delay_s=float(spec.get("start_delay_s", 1.0)))
+    op.start()
+    try:
+        targets = {OPERATOR_TARGET: bind_methods(op, OPERATOR_METHODS)}
+    except BaseException:
+        op.stop()
+        raise
+    return ChildService(ready={OPERATOR_TARGET: {"prefix": op.prefix}}, targets=targets,
+                        close=op.stop)
+
+
+class OperatorProcess:
+    """
+    The scripted operator as a child process (``start``), with the in-process operator's
+    controls: ``set_deadman``, ``freeze``, ``drop_token`` and ``stats`` are blocking RPC round
+    trips (~1 ms); ``operator`` is the generic proxy.
+    """
+
+    def __init__(self, child: ChildProcess, prefix: str) -> None:
+        self.child = child
+        self.prefix = prefix
+        self.operator: RemoteProxy = child.proxy(OPERATOR_TARGET)
+
+    @classmethod
+    async def start(cls, zenoh_cfg: ZenohConfig, run_dir: Path,
+                    realtime: RealtimeConfig | None = None, *, prefix: str | None = None,
+                    script: str = "demo", rate_hz: float = 200.0, start_delay_s: float = 1.0,
+                    timeout_s: float = 20.0, log_level: str = "info") -> OperatorProcess:
+        """
+        Spawn ``python -m teleopd.sim.operator --spec run_dir/operator.json``; returns once its
+        session is open and it publishes.  Arguments as ``SimulatedOperator``'s.
+
+        Raises:
+            ValueError: unknown script or rate out of range (checked before spawning).
+            teleopd.sim.child.ChildStartError: the child died or timed out (stderr tail in the
+                message).
+        """
+        check_script(script, rate_hz)
+        prefix = validate_prefix(prefix or zenoh_cfg.prefix)
+        spec = {"zenoh": zenoh_cfg.model_dump(mode="json"), "prefix": prefix, "script": script,
+                "rate_hz": rate_hz, "start_delay_s": start_delay_s,
+                "realtime": realtime.model_dump(mode="json") if realtime is not None else None,
+                "log_level": log_level}
+        path = write_spec(Path(run_dir).resolve() / SPEC_FILE, spec)
+        child = await ChildProcess.spawn("operator", "teleopd.sim.operator", ["--spec", str(path)],
+                                         timeout_s=timeout_s)
+        log.info("operator_process_started", pid=child.pid, prefix=prefix)
+        return cls(child, prefix)
+
+    def set_deadman(self, held: bool | None) -> None:
+        """Force the handle held/released; ``None`` returns to the script's timing."""
+        self.operator.set_deadman(held)
+
+    def freeze(self, frozen: bool) -> None:
+        """Stop (or resume) publishing while keeping the liveliness token: a hung master."""
+        self.operator.freeze(frozen)
+
+    def drop_token(self) -> None:
+        """Undeclare the liveliness token only (the master 'leaves' but keeps publishing)."""
+        self.operator.drop_token()
+
+    def stats(self) -> dict[str, Any]:
+        """``SimulatedOperator.stats()`` of the child."""
+        result = self.operator.stats()
+        return dict(result) if isinstance(result, Mapping) else {}
+
+    @property
+    def pid(self) -> int:
+        return self.child.pid
+
+    @property
+    def returncode(self) -> int | None:
+        """The child's exit code, None while it runs."""
+        return self.child.returncode
+
+    def stop_blocking(self, timeout_s: float = 2.0) -> int | None:
+        """Stop publishing (the token goes), close the session, end the child; idempotent."""
+        return self.child.stop_blocking(timeout_s)
+
+    async def stop(self, timeout_s: float = 2.0) -> int | None:
+        """``stop_blocking`` without blocking the loop; returns the exit code."""
+        return await self.child.stop(timeout_s)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Standalone operator: peer session connecting to the daemon, runs until SIGINT/SIGTERM."""
+    """Standalone operator: peer session connecting to the daemon, runs until SIGINT/SIGTERM;
+    with ``--spec`` a child of ``OperatorProcess``."""
     p = argparse.ArgumentParser(prog="python -m teleopd.sim.operator", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="daemon zenoh endpoint")
@@ -267,7 +400,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--start-delay", type=float, default=1.0, help="s before the deadman is held")
     p.add_argument("--lease-ms", type=int, default=1000)
     p.add_argument("--duration", type=float, default=0.0, help="s to run (0 = until signalled)")
+    p.add_argument("--spec", help="child mode (OperatorProcess): JSON spec file; other options "
+                                  "are ignored")
     args = p.parse_args(argv)
+    if args.spec:
+        return child_main(args.spec, start_operator, OPERATOR_TARGET)
     cfg = ZenohConfig(listen=(), connect=(args.connect,), prefix=args.prefix,
                       lease_ms=args.lease_ms)
     op = SimulatedOperator(cfg, script=args.script, rate_hz=args.rate,

@@ -61,6 +61,14 @@ class ArduinoSimulator:
         self.counters: dict[str, int] = {"lines": 0, "conversions": 0, "dropped": 0}
         self.last_raw16: int | None = None
 
+    def endpoint_info(self) -> dict[str, str]:
+        """What a driver opens: ``{"port": <pty slave path>}`` (any process of this user)."""
+        return {"port": self.endpoint}
+
+    def stats(self) -> dict[str, int]:
+        """A copy of ``counters`` (lines, conversions, dropped)."""
+        return dict(self.counters)
+
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
         if self._thread is not None:

@@ -1,5 +1,6 @@
 """
-Wire-level FTM115 / ATI CAN-OEM simulator on a python-can ``virtual`` bus (protocols.md §5.10).
+Wire-level FTM115 / ATI CAN-OEM simulator on a python-can bus (protocols.md §5.10): ``virtual``
+in the daemon's process, ``teleopd-unix`` in its own (``teleopd.sim.process``).
 
 A thread answers the real request frames (READ_SG, READ_MATRIX, SET_ACTIVE_CALIBRATION, serial,
 counts per unit, unit codes, firmware, diagnostic ADC, RESET).  A gauge sample is computed when
@@ -28,6 +29,7 @@ import structlog
 from numpy.typing import NDArray
 
 from teleopd.drivers.ftm115 import codec
+from teleopd.sim.devices.bus import IN_PROCESS, bus_channel, open_bus
 from teleopd.sim.ft_noise import (
     DYNAMIC_STD,
     STATIC_STD,
@@ -49,6 +51,8 @@ class Ftm115SimConfig(pydantic.BaseModel):
 
     model_config = pydantic.ConfigDict(extra="forbid")
 
+    interface: str = IN_PROCESS     # python-can interface: virtual, or teleopd-unix (channel =
+    #                                 the bus directory, the simulator in another process)
     channel: str = "teleopd-ft"
     base_id: int = pydantic.Field(0x20, ge=0, le=codec.BASE_ID_MAX)
     counts_per_force: int = pydantic.Field(1_000_000, gt=0)    # CRF / griloHBG convention
@@ -101,12 +105,15 @@ def sensor_matrix(response: NDArray[np.float64], counts_per_force: int,
 
 
 class Ftm115Simulator:
-    """FTM115 on its own virtual bus instance; ``endpoint`` is the channel name."""
+    """
+    FTM115 on its own bus; ``endpoint`` is the channel (virtual channel name or absolute
+    ``teleopd-unix`` directory), ``endpoint_info()`` adds the interface.
+    """
 
     def __init__(self, model: RigModel, options: dict[str, Any] | None = None) -> None:
         self.cfg = Ftm115SimConfig.model_validate(options or {})
         self.model = model
-        self.endpoint = self.cfg.channel
+        self.endpoint = bus_channel(self.cfg.interface, self.cfg.channel)
         c = self.cfg
         self.matrix = sensor_matrix(gauge_response(c.cross_coupling), c.counts_per_force,
                                     c.counts_per_torque)
@@ -126,16 +133,20 @@ class Ftm115Simulator:
         self._bus: can.BusABC | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._tx_lock = threading.Lock()   # the bus thread and send_error_frame both send
         self.counters: dict[str, int] = {"requests": 0, "samples": 0, "saturated": 0,
                                          "send_failures": 0, "ignored": 0}
         self._base = c.base_id
+
+    def endpoint_info(self) -> dict[str, str]:
+        """What a driver opens: ``{"interface": ..., "channel": ...}``."""
+        return {"interface": self.cfg.interface, "channel": self.endpoint}
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
         if self._thread is not None:
             return
-        self._bus = can.Bus(interface="virtual", channel=self.cfg.channel,
-                            receive_own_messages=False, rx_queue_size=1024)
+        self._bus = open_bus(self.cfg.interface, self.endpoint, rx_queue_size=1024)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"sim-ftm115-{self.cfg.channel}",
                                         daemon=True)
@@ -175,6 +186,10 @@ class Ftm115Simulator:
         """Extra load (Fx..Tz, SENSOR frame, N and N·m) on top of the model, e.g. a collision."""
         with self._lock:
             self._external = np.asarray(wrench, dtype=float)
+
+    def stats(self) -> dict[str, int]:
+        """A copy of ``counters`` (requests, samples, saturated, send_failures, ignored)."""
+        return dict(self.counters)
 
     def bias_at(self, temperature_c: float) -> NDArray[np.float64]:
         """The simulated bias (N, N·m) at a temperature (for tests and docs)."""
@@ -284,6 +299,7 @@ class Ftm115Simulator:
         if bus is None:
             return
         try:
-            bus.send(msg, timeout=0.0)
+            with self._tx_lock:
+                bus.send(msg, timeout=0.0)
         except can.CanError:
             self.counters["send_failures"] += 1

@@ -1,5 +1,6 @@
 """
-Wire-level Powerball LWA 4P simulator: six SMP nodes on a python-can virtual bus.
+Wire-level Powerball LWA 4P simulator: six SMP nodes on a python-can bus (``virtual`` in the
+daemon's process, ``teleopd-unix`` when the simulator runs in its own, ``teleopd.sim.process``).
 
 It answers the frames the real nodes answer (GET_STATE fragments, OK acknowledgements,
 GET_CONFIG), drives ``RigModel.command_velocity`` / ``set_brake``, enforces the soft limits and,
@@ -36,6 +37,7 @@ import structlog
 
 from teleopd.drivers.powerball_smp import codec as smp
 from teleopd.drivers.powerball_smp.codec import Cmd, StateBit
+from teleopd.sim.devices.bus import IN_PROCESS, bus_channel, open_bus
 from teleopd.sim.model import RigModel
 
 log = structlog.get_logger(__name__).bind(component="sim", device="powerball-smp")
@@ -50,7 +52,9 @@ class PowerballSimConfig(pydantic.BaseModel):
 
     model_config = pydantic.ConfigDict(extra="forbid")
 
-    channel: str | None = None             # virtual bus channel; None = unique per instance
+    interface: str = IN_PROCESS            # python-can interface: virtual (in-process) or
+    #                                        teleopd-unix (channel = bus directory, cross-process)
+    channel: str | None = None             # bus channel; None = a unique virtual channel
     node_ids: tuple[int, ...] = (3, 4, 5, 6, 7, 8)
     # Trip thresholds.  Velocity: thesis Table 2.3 (rad/s, = "relative" with a 1 rad/s max).
     max_vel_rad_s: Vec6 = (0.45, 0.5, 0.5, 0.6, 0.8, 1.0)
@@ -67,6 +71,13 @@ class PowerballSimConfig(pydantic.BaseModel):
     referenced: bool = True
     float_units: bool = False              # a module left in float mode: GET_CONFIG in float32 bits
     error_repeat_s: float = 15.0           # unacknowledged errors repeat (manual: 15 s)
+
+    @pydantic.model_validator(mode="after")
+    def _channel_named(self) -> PowerballSimConfig:
+        if self.channel is None and self.interface != IN_PROCESS:
+            raise ValueError(f"interface {self.interface!r} needs a channel (e.g. the bus "
+                             "directory of teleopd-unix)")
+        return self
 
 
 @dataclass
@@ -238,8 +249,9 @@ class SmpNodes:
             s |= StateBit.BRAKE
         return s
 
-    def _state_frames(self, node: _Node) -> list[bytes]:
-        q, qd = self.model.joint_state()
+    def _state_frames(self, node: _Node, sample: tuple[Vec6, Vec6] | None = None) -> list[bytes]:
+        """State reply frames of a node, from ``sample`` (q, qd) or the model now."""
+        q, qd = self.model.joint_state() if sample is None else sample
         j = node.joint
         state = self._state_byte(node, qd[j])
         if node.mode & (smp.StateMode.POSITION | smp.StateMode.VELOCITY):
@@ -252,24 +264,29 @@ class SmpNodes:
     def poll(self) -> list[can.Message]:
         """Broadcasts, soft-limit checks and error repeats that are due now."""
         with self.lock:
-            t = self.now()
-            q, _ = self.model.joint_state()
+            # one model sample for all nodes of this poll (the model integrates once per poll,
+            # not once per node); read again after a trip braked a joint
+            sample = self.model.joint_state()
+            t = self.model.t_s
             out: list[can.Message] = []
             for node in self.nodes.values():
                 if node.killed:
                     continue
                 j = node.joint
+                q = sample[0]
                 if node.error == smp.NO_ERROR and not node.brake:
                     if q[j] > self.cfg.max_pos_rad[j]:
                         self._trip(node, 0xD6, t, f"q={q[j]:.4f}")
+                        sample = self.model.joint_state()
                     elif q[j] < self.cfg.min_pos_rad[j]:
                         self._trip(node, 0xD5, t, f"q={q[j]:.4f}")
+                        sample = self.model.joint_state()
                 if node.error != smp.NO_ERROR and t >= node.next_error_repeat:
                     node.next_error_repeat = t + self.cfg.error_repeat_s
                     self._pending_errors.append((node, node.error))
                 if node.period_s > 0 and t >= node.next_bcast:
                     node.next_bcast = max(node.next_bcast + node.period_s, t)
-                    out += self._emit(node, self._state_frames(node), smp.REPLY_ID_BASE)
+                    out += self._emit(node, self._state_frames(node, sample), smp.REPLY_ID_BASE)
             return self.take_errors() + out
 
     def take_errors(self) -> list[can.Message]:
@@ -303,27 +320,35 @@ class SmpNodes:
 
 class PowerballSimulator:
     """
-    The six SMP nodes on their own virtual-bus instance, served by one thread.
+    The six SMP nodes on their own bus, served by one thread.
 
-    ``endpoint`` is the virtual channel name: drivers open ``interface="virtual"`` on it
-    (``channel = "sim:powerball-smp"`` resolves to it).
+    ``endpoint`` is the bus channel (a virtual channel name, or the absolute bus directory of
+    ``teleopd-unix``); ``endpoint_info()`` adds the interface, so ``interface = "sim:arm"``,
+    ``channel = "sim:arm"`` resolve to what a driver must open (``teleopd.sim.rig``).
     """
 
     def __init__(self, model: RigModel, options: dict[str, Any]) -> None:
         self.cfg = PowerballSimConfig.model_validate(options)
-        self.endpoint = self.cfg.channel or f"teleopd-sim-smp-{next(_channel_ids)}"
+        self.endpoint = bus_channel(self.cfg.interface, self.cfg.channel
+                                    or f"teleopd-sim-smp-{next(_channel_ids)}")
         self.core = SmpNodes(model, self.cfg)
         self._bus: can.BusABC | None = None
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
+        self._tx_lock = threading.Lock()   # the bus thread and fault injection both send
         self.bus_errors = 0
+        self.send_failures = 0             # frames no receiver could take (a stalled reader)
+
+    def endpoint_info(self) -> dict[str, str]:
+        """What a driver opens: ``{"interface": ..., "channel": ...}``."""
+        return {"interface": self.cfg.interface, "channel": self.endpoint}
 
     @property
     def trips(self) -> int:
         return self.core.trips
 
     def start(self) -> None:
-        self._bus = can.Bus(interface="virtual", channel=self.endpoint, receive_own_messages=False)
+        self._bus = open_bus(self.cfg.interface, self.endpoint)
         self._running.set()
         self._thread = threading.Thread(target=self._run, name=f"sim-smp-{self.endpoint}",
                                         daemon=True)
@@ -340,14 +365,21 @@ class PowerballSimulator:
 
     def _send(self, msgs: list[can.Message]) -> None:
         assert self._bus is not None
-        for m in msgs:
-            self._bus.send(m)
+        with self._tx_lock:
+            for m in msgs:
+                try:
+                    self._bus.send(m)
+                except can.CanError as exc:   # teleopd-unix: the receiver's queue is full
+                    self.send_failures += 1
+                    if self.send_failures == 1 or self.send_failures % 1000 == 0:
+                        log.warning("simulator_send_failed", error=str(exc)[:200],
+                                    count=self.send_failures)
 
     def _run(self) -> None:
         assert self._bus is not None
         core = self.core
         while self._running.is_set():
-            wait = min(max(core.next_due() - core.now(), 0.0), 0.005)
+            wait = min(max(core.next_due() - core.model.clock_s(), 0.0), 0.005)
             try:
                 msg = self._bus.recv(timeout=wait)
                 if msg is not None:
@@ -381,7 +413,15 @@ class PowerballSimulator:
         """Put a CAN error frame on the bus (what SocketCAN reports for bit/stuff/ACK errors)."""
         self.bus_errors += 1
         if self._bus is not None:
-            self._bus.send(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
+            self._send([can.Message(is_error_frame=True, arbitration_id=0, data=b"")])
+
+    def stats(self) -> dict[str, int]:
+        """Counters (what a test reads over RPC, where ``trips`` is not callable)."""
+        with self.core.lock:
+            c = self.core
+            return {"trips": c.trips, "frames_rx": c.frames_rx, "frames_tx": c.frames_tx,
+                    "ignored": c.ignored, "bus_errors": self.bus_errors,
+                    "send_failures": self.send_failures}
 
     def node_errors(self) -> dict[int, str]:
         """Current error name per joint (1-based), for assertions."""
