@@ -14,7 +14,7 @@ import structlog
 from teleopd.app.config import Config
 from teleopd.app.root import Rig, open_rig
 from teleopd.core.errors import ConfigError
-from teleopd.runtime.gc_tuning import apply_realtime
+from teleopd.runtime.gc_tuning import apply_realtime, freeze_after_startup
 from teleopd.runtime.supervisor import Shutdown, TaskFailed, raise_when, signal_event, supervised
 
 log = structlog.get_logger(__name__, component="daemon")
@@ -25,6 +25,11 @@ async def serve(cfg: Config, *, shutdown_trigger: asyncio.Event | None = None,
     """Run the daemon until the trigger (default: SIGINT/SIGTERM); returns the exit code."""
     trigger = shutdown_trigger or signal_event(signal.SIGINT, signal.SIGTERM)
     sup = cfg.root.supervision
+    rt = cfg.root.realtime
+    # scheduling first, before zenoh, the drivers and the executor start their threads: a
+    # thread keeps the policy it was created with, and a SCHED_OTHER thread holding the GIL
+    # while the CPUs run real-time work would stall the real-time loop (priority inversion)
+    log.info("realtime", **apply_realtime(rt.model_copy(update={"gc_freeze": False})))
     rig_cm = open_rig(cfg)
     opening = asyncio.create_task(rig_cm.__aenter__(), name="open-rig")
     stop_wait = asyncio.create_task(trigger.wait(), name="shutdown-during-start")
@@ -42,7 +47,8 @@ async def serve(cfg: Config, *, shutdown_trigger: asyncio.Event | None = None,
     rig = opening.result()
     rc = 0
     try:
-        log.info("realtime", **apply_realtime(cfg.root.realtime))
+        if rt.gc_freeze:
+            freeze_after_startup()
         rig.notifier.ready()
         rig.notifier.status(f"running rig={cfg.root.rig}")
         if on_ready is not None:

@@ -277,11 +277,22 @@ def read_spec(path: str | Path) -> dict[str, Any]:
     return spec
 
 
+def reset_scheduling() -> None:
+    """SCHED_OTHER at the default niceness (never fails: not Linux, nothing to do)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+
+
 def apply_child_realtime(cfg: RealtimeConfig | None, *, started: bool) -> None:
     """
     A child's process tuning, never fatal: everything but the GC freeze before start-up (threads
     started later inherit SCHED_FIFO, affinity and timer slack), the freeze after it.
     """
+    if not started and (cfg is None or cfg.sched_fifo_priority is None):
+        # started by a SCHED_FIFO daemon, the child inherited its policy: back to ordinary
+        reset_scheduling()
     if cfg is None:
         return
     try:

@@ -14,7 +14,7 @@ import pytest
 
 from teleopd.core.messages import CommandMode, JointState, MasterState
 from teleopd.pipeline.control.arm_cycle import ArmCycle, CycleInputs, CycleOutput, CyclePolicy, Request
-from teleopd.pipeline.control.arm_law import ArmLaw
+from teleopd.pipeline.control.arm_law import ArmLaw, LawStep
 from teleopd.pipeline.control.joint_control import ControlConfig
 from teleopd.pipeline.control.mapping import MappingConfig
 from teleopd.pipeline.control.teleop_state import State
@@ -284,6 +284,29 @@ class TestTransitions:
         out = rig.tick(Request("drives_reset", token=token, result={"ok": False, "error": "bus"}))
         assert out.replies[0].body["ok"] is False
         assert rig.cycle.state is State.FAULT
+
+    def test_law_disengage_request_drops_to_enabled(self) -> None:
+        """A refused IK branch change (the law's disengage reason) drops TELEOP -> ENABLED."""
+        cycle = make_cycle()
+        rig = Rig(cycle)
+        rig.engage()
+        real_step = cycle.law.step
+
+        def branch_change(*args: Any) -> LawStep:
+            out = real_step(*args)
+            return LawStep(out.command, "IK branch change refused (1.20 rad step)")
+
+        cycle.law.step = branch_change  # type: ignore[method-assign]
+        out = rig.tick()
+        assert rig.cycle.state is State.ENABLED
+        assert "branch change" in rig.cycle.sm.reason
+        assert any(f.event == "disengaged" for f in out.facts)
+        cycle.law.step = real_step  # type: ignore[method-assign]
+        rig.deadman = False
+        rig.tick()
+        rig.deadman = True
+        rig.tick()
+        assert rig.cycle.state is State.TELEOP   # a fresh press continues
 
     def test_absolute_engage_far_away_is_refused(self) -> None:
         """Absolute mode: engaging with the master far from the slave is refused, stays ENABLED."""
