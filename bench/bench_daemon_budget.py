@@ -82,15 +82,6 @@ def _has(text: str, snippet: str) -> None:
     assert n == 1, f"config snippet found {n} times (expected once): {snippet!r}"
 
 
-def _drop_line(text: str, snippet: str) -> str:
-    """Remove the one line containing ``snippet``."""
-    lines = text.splitlines(keepends=True)
-    hits = [i for i, line in enumerate(lines) if snippet in line]
-    assert len(hits) == 1, f"config line found {len(hits)} times (expected once): {snippet!r}"
-    del lines[hits[0]]
-    return "".join(lines)
-
-
 def build_config(layout: str, port: int, prefix: str, state_dir: Path) -> str:
     text = default_sim_text()
     text = _sub(text, 'listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]')
@@ -99,28 +90,19 @@ def build_config(layout: str, port: int, prefix: str, state_dir: Path) -> str:
     # loopback only, never scouting: the shipped text already says so; keep it asserted
     _has(text, "multicast_scouting = false")
     _has(text, "calibrate_if_missing = true")
-    if layout == "own":
-        _has(text, "own_process = true                          # the simulators")
-        _has(text, "own_process = true                          # the scripted operator")
-        _has(text, "sched_fifo_priority = 40")
+    # the packaged default is the in-process layout with relaxed staleness: "inline" as shipped
+    if layout == "inline":
         return text
-    # own-nort and inline: no SCHED_FIFO anywhere
-    text = _drop_line(text, "sched_fifo_priority = 40")
-    text = _drop_line(text, "realtime = { sched_fifo_priority = 20 }")
-    text = _drop_line(text, "realtime = { sched_fifo_priority = 10 }")
+    text = _sub(text, "own_process = false                         # the simulators",
+                "own_process = true                          # the simulators")
+    text = _sub(text, "own_process = false                         # the scripted operator",
+                "own_process = true                          # the scripted operator")
     if layout == "own-nort":
         return text
-    assert layout == "inline", layout
-    text = _sub(text, "own_process = true                          # the simulators",
-                "own_process = false                         # the simulators")
-    text = _sub(text, "own_process = true                          # the scripted operator",
-                "own_process = false                         # the scripted operator")
-    text = _sub(text, "[safety]\n",
-                "[safety]\njoint_state_max_age_s = 0.1\nwrench_max_age_s = 0.1\nft_loss_s = 0.3\n")
-    text = _sub(text, 'channel = "sim:arm", quiet_s = 0.1 }',
-                'channel = "sim:arm", quiet_s = 0.1, stale_after_s = 0.1 }')
-    text = _sub(text, 'options = { interface = "sim:ft", channel = "sim:ft" }',
-                'options = { interface = "sim:ft", channel = "sim:ft", stale_after_s = 0.1 }')
+    assert layout == "own", layout
+    text = _sub(text, "# sched_fifo_priority = 40", "sched_fifo_priority = 40")
+    text = _sub(text, "# realtime = { sched_fifo_priority = 20 }", "realtime = { sched_fifo_priority = 20 }")
+    text = _sub(text, "# realtime = { sched_fifo_priority = 10 }", "realtime = { sched_fifo_priority = 10 }")
     return text
 
 

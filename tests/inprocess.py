@@ -24,9 +24,6 @@ def sim_config(tmp: Path, prefix: str, *replace: tuple[str, str]) -> config.Conf
     for old, new in (('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]'),
                      ('prefix = "teleopd/sim"', f'prefix = "{prefix}"'),
                      ('state_dir = "~/.local/state/teleopd-sim"', f'state_dir = "{tmp}"'),
-                     # in-process: the daemon's SCHED_FIFO would stay on pytest's main thread
-                     # for the rest of the session and starve every later test's processes
-                     ("sched_fifo_priority = 40", "# sched_fifo_priority = 40"),
                      *replace):
         assert old in text, old
         text = text.replace(old, new)
