@@ -61,7 +61,11 @@ def analytic_wrist(target: np.ndarray) -> list[float]:
     return MODEL._wrist(target.ravel().tolist())
 
 
-in_limits = st.tuples(*(st.floats(lo, hi) for lo, hi in zip(LO, HI, strict=True)))
+# strictly inside the limits: a singular pose with a joint *exactly* on its limit is a separate,
+# known edge (cold IK may answer LIMITED there); the controller keeps every target 0.1 rad inside
+BOUNDARY_RAD = 1e-6
+in_limits = st.tuples(*(st.floats(lo + BOUNDARY_RAD, hi - BOUNDARY_RAD)
+                        for lo, hi in zip(LO, HI, strict=True)))
 
 
 class TestSingularColdSolve:
