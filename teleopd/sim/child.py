@@ -675,3 +675,26 @@ def write_spec(path: Path, spec: Mapping[str, Any]) -> Path:
     with os.fdopen(fd, "w", encoding="utf-8") as f:
         json.dump(spec, f, indent=1)
     return path
+
+
+class ChildHandle:
+    """What the root needs of any simulator child: its pid, exit code and an orderly stop."""
+
+    child: ChildProcess
+
+    @property
+    def pid(self) -> int:
+        return self.child.pid
+
+    @property
+    def returncode(self) -> int | None:
+        """The child's exit code, None while it runs."""
+        return self.child.returncode
+
+    def stop_blocking(self, timeout_s: float = 2.0) -> int | None:
+        """End the child (close stdin, wait, SIGTERM, SIGKILL); idempotent."""
+        return self.child.stop_blocking(timeout_s)
+
+    async def stop(self, timeout_s: float = 2.0) -> int | None:
+        """``stop_blocking`` without blocking the loop; returns the exit code."""
+        return await self.child.stop(timeout_s)

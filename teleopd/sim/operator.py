@@ -47,6 +47,7 @@ from teleopd.core.wire import (
 )
 from teleopd.runtime.gc_tuning import RealtimeConfig
 from teleopd.sim.child import (
+    ChildHandle,
     ChildProcess,
     ChildService,
     RemoteProxy,
@@ -315,7 +316,7 @@ def start_operator(spec: Mapping[str, Any]) -> ChildService:
                         close=op.stop)
 
 
-class OperatorProcess:
+class OperatorProcess(ChildHandle):
     """
     The scripted operator as a child process (``start``), with the in-process operator's
     controls: ``set_deadman``, ``freeze``, ``drop_token`` and ``stats`` are blocking RPC round
@@ -370,22 +371,6 @@ class OperatorProcess:
         result = self.operator.stats()
         return dict(result) if isinstance(result, Mapping) else {}
 
-    @property
-    def pid(self) -> int:
-        return self.child.pid
-
-    @property
-    def returncode(self) -> int | None:
-        """The child's exit code, None while it runs."""
-        return self.child.returncode
-
-    def stop_blocking(self, timeout_s: float = 2.0) -> int | None:
-        """Stop publishing (the token goes), close the session, end the child; idempotent."""
-        return self.child.stop_blocking(timeout_s)
-
-    async def stop(self, timeout_s: float = 2.0) -> int | None:
-        """``stop_blocking`` without blocking the loop; returns the exit code."""
-        return await self.child.stop(timeout_s)
 
 
 def main(argv: list[str] | None = None) -> int:

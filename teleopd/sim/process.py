@@ -34,6 +34,7 @@ import structlog
 from teleopd.core.errors import ConfigError
 from teleopd.runtime.gc_tuning import RealtimeConfig
 from teleopd.sim.child import (
+    ChildHandle,
     ChildProcess,
     ChildService,
     Method,
@@ -139,7 +140,7 @@ def _endpoint_map(ready: Mapping[str, Any]) -> dict[str, dict[str, str]]:
     return out
 
 
-class SimProcess:
+class SimProcess(ChildHandle):
     """
     The parent's handle on a simulator child (``start``): its endpoints and RPC proxies.
 
@@ -204,22 +205,6 @@ class SimProcess:
                               + (", ".join(sorted(self._endpoints)) or "none"))
         return self.child.proxy(name)
 
-    @property
-    def pid(self) -> int:
-        return self.child.pid
-
-    @property
-    def returncode(self) -> int | None:
-        """The child's exit code, None while it runs."""
-        return self.child.returncode
-
-    def stop_blocking(self, timeout_s: float = 2.0) -> int | None:
-        """Stop the simulators and the child (close stdin, wait, SIGTERM, SIGKILL); idempotent."""
-        return self.child.stop_blocking(timeout_s)
-
-    async def stop(self, timeout_s: float = 2.0) -> int | None:
-        """``stop_blocking`` without blocking the loop; returns the exit code."""
-        return await self.child.stop(timeout_s)
 
 
 if __name__ == "__main__":
