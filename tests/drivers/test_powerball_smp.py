@@ -176,11 +176,13 @@ class TestMotion:
                 await _spin(drv, 0.05)
                 assert set(sim.node_errors().values()) == {"FAST_STOP"}
                 assert "joint1:FAST_STOP" in drv.health().faults
-                # with faults reported, a STOP (what the control cycle sends in FAULT) still
-                # puts CMD_STOP on the wire for every node
+                # the control cycle repeats STOP every tick in FAULT: the drives are braked
+                # already, so a repeat puts nothing more on the bus (no flood of stops)
                 tx = drv.health().counters["frames_tx"]
                 assert CommandMode.STOP == drv.write_command(_cmd(ZERO, CommandMode.STOP)).mode
-                assert drv.health().counters["frames_tx"] == tx + 6
+                assert drv.health().counters["frames_tx"] == tx
+                s = drv.read_state()
+                assert s is not None and s.brakes_on
                 drv.reset_faults()
                 await _spin(drv, 0.05)
                 assert set(sim.node_errors().values()) == {"NO_ERROR"}
@@ -243,13 +245,17 @@ class TestTrips:
                            for e in logs)
                 s = drv.read_state()
                 assert s is not None and s.brakes_on and "joint1:CURRENT" in s.faults
-                # the control cycle's STOP reaches the nodes; the driver refuses nothing itself
+                # the trip braked every joint; the control cycle's STOP finds them braked and
+                # sends nothing more; the driver refuses no velocity command itself, and after
+                # one the next STOP brakes again on the wire
                 tx = drv.health().counters["frames_tx"]
                 out = drv.write_command(_cmd(ZERO, CommandMode.STOP))
                 assert (ZERO, CommandMode.STOP) == (out.velocity, out.mode)
-                assert drv.health().counters["frames_tx"] == tx + 6
+                assert drv.health().counters["frames_tx"] == tx
                 out = drv.write_command(_cmd(ZERO))
                 assert out.mode is CommandMode.VELOCITY
+                assert drv.health().counters["frames_tx"] == tx + 6
+                drv.write_command(_cmd(ZERO, CommandMode.STOP))
                 assert drv.health().counters["frames_tx"] == tx + 12
         run(body)
 

@@ -271,6 +271,10 @@ class PowerballSmp(ArmDriver):
         if not self.active or self._bus is None:
             return JointCommand(t_ns=now, seq=self._cmd_seq, velocity=_ZERO6, mode=CommandMode.STOP)
         if cmd.mode is not CommandMode.VELOCITY:
+            # the cycle repeats STOP every tick while it holds the rig in FAULT: brake once
+            # (FAST_STOP always goes out), do not flood the bus with stops the nodes obeyed
+            if cmd.mode is CommandMode.STOP and self._braked:
+                return JointCommand(t_ns=now, seq=self._cmd_seq, velocity=_ZERO6, mode=cmd.mode)
             code = Cmd.CMD_FAST_STOP if cmd.mode is CommandMode.FAST_STOP else Cmd.CMD_STOP
             self._braked = self._send_to_all(smp.encode_simple(code))
             self.counters["stops"] += 1
