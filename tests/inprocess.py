@@ -24,6 +24,11 @@ def sim_config(tmp: Path, prefix: str, *replace: tuple[str, str]) -> config.Conf
     for old, new in (('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]'),
                      ('prefix = "teleopd/sim"', f'prefix = "{prefix}"'),
                      ('state_dir = "~/.local/state/teleopd-sim"', f'state_dir = "{tmp}"'),
+                     # in-process the simulators share pytest's GIL with the daemon: wider
+                     # staleness margins so a loaded machine does not fault a test about
+                     # something else (the reactions under test are far slower than this)
+                     ('quiet_s = 0.1, stale_after_s = 0.1', 'quiet_s = 0.1, stale_after_s = 0.3'),
+                     ("joint_state_max_age_s = 0.1", "joint_state_max_age_s = 0.3"),
                      *replace):
         assert old in text, old
         text = text.replace(old, new)
