@@ -103,7 +103,10 @@ async def run(p: ArmControlPorts) -> None:
                                else None),
                 has_calibration=bool(cal),
             )
-            out = p.cycle.step(inp, p.internal.drain() + p.requests.drain())
+            # no allocation on the usual tick: both queues are empty nearly always
+            reqs = (p.internal.drain() + p.requests.drain()
+                    if len(p.internal) or len(p.requests) else ())
+            out = p.cycle.step(inp, reqs)
             sent = p.arm.write_command(out.command)
             p.cycle.sent(sent)
             p.commands.publish(sent)

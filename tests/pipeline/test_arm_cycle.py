@@ -259,6 +259,8 @@ class TestTransitions:
         refused = rig.request("enable")
         assert refused["ok"] is False and "reset" in refused["message"]
         assert rig.request("reset")["state"] == "idle"
+        rig.deadman = True   # a held handle in IDLE after a reset moves nothing
+        assert speed(rig.ticks(20)) == 0.0 and rig.cycle.state is State.IDLE
         rig.request("enable")
         rig.deadman = False
         rig.tick()
