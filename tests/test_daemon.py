@@ -92,6 +92,12 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
             proc.wait(5)
 
 
+def _calibrated(daemon: Daemon) -> None:
+    """Wait for the start-up arc's file, so a test also runs on its own (pytest path::test)."""
+    daemon.wait_status(lambda s: (daemon.state / "ft_calibration.json").exists()
+                       and s["daemon"]["state"] != "calibrating", 90.0, "the start-up calibration")
+
+
 class TestDaemonEndToEnd:
     def test_calibrates_then_engages_and_tracks(self, daemon: Daemon) -> None:
         """With no calibration on file the arc runs first; then the operator engages."""
@@ -175,6 +181,7 @@ class TestDaemonEndToEnd:
 
     def test_teleopctl_calibrate_with_progress(self, daemon: Daemon) -> None:
         """teleopctl calibrate runs the arc from ENABLED, shows progress, saves a new file."""
+        _calibrated(daemon)
         before = (daemon.state / "ft_calibration.json").stat().st_mtime
         assert daemon.call("disable")["state"] == "idle"
         assert daemon.call("enable")["state"] == "enabled"
@@ -193,6 +200,7 @@ class TestDaemonEndToEnd:
 
     def test_rebias_in_known_pose(self, daemon: Daemon) -> None:
         """--rebias: to the calibration pose, average, back; a new file, the previous one kept."""
+        _calibrated(daemon)
         assert daemon.call("disable")["state"] == "idle"
         assert daemon.call("enable")["state"] == "enabled"
         before = (daemon.state / "ft_calibration.json").read_bytes()
