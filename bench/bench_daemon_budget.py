@@ -90,20 +90,33 @@ def build_config(layout: str, port: int, prefix: str, state_dir: Path) -> str:
     # loopback only, never scouting: the shipped text already says so; keep it asserted
     _has(text, "multicast_scouting = false")
     _has(text, "calibrate_if_missing = true")
-    # the packaged default is the in-process layout with relaxed staleness: "inline" as shipped
-    if layout == "inline":
+    # the packaged default is the own-process layout with SCHED_FIFO: "own" as shipped
+    if layout == "own":
         return text
-    text = _sub(text, "own_process = false                         # the simulators",
-                "own_process = true                          # the simulators")
-    text = _sub(text, "own_process = false                         # the scripted operator",
-                "own_process = true                          # the scripted operator")
     if layout == "own-nort":
+        for old, new in (("sched_fifo_priority = 40", "# sched_fifo_priority = 40"),
+                         ("realtime = { sched_fifo_priority = 20 }", "# realtime = { sched_fifo_priority = 20 }"),
+                         ("realtime = { sched_fifo_priority = 10 }", "# realtime = { sched_fifo_priority = 10 }")):
+            text = _sub(text, old, new)
         return text
-    assert layout == "own", layout
-    text = _sub(text, "# sched_fifo_priority = 40", "sched_fifo_priority = 40")
-    text = _sub(text, "# realtime = { sched_fifo_priority = 20 }", "realtime = { sched_fifo_priority = 20 }")
-    text = _sub(text, "# realtime = { sched_fifo_priority = 10 }", "realtime = { sched_fifo_priority = 10 }")
+    assert layout == "inline", layout
+    for old, new in INLINE:
+        text = _sub(text, old, new)
     return text
+
+
+INLINE: tuple[tuple[str, str], ...] = (
+    # the old single-process layout, no FIFO, with the relaxed staleness it needs not to fault
+    ("own_process = true                          # the simulators",
+     "own_process = false                         # the simulators"),
+    ("own_process = true                          # the scripted operator",
+     "own_process = false                         # the scripted operator"),
+    ("sched_fifo_priority = 40", "# sched_fifo_priority = 40"),
+    ('quiet_s = 0.1 }', 'quiet_s = 0.1, stale_after_s = 0.1 }'),
+    ('channel = "sim:ft" }', 'channel = "sim:ft", stale_after_s = 0.1 }'),
+    ("auto_enable = true ",
+     "joint_state_max_age_s = 0.1\nwrench_max_age_s = 0.1\nft_loss_s = 0.3\nauto_enable = true "),
+)
 
 
 # -- /proc -----------------------------------------------------------------------------------------

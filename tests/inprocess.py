@@ -17,19 +17,33 @@ from teleopd.app.root import Rig
 from teleopd.transport.zenoh_link import free_loopback_port
 
 
+INPROCESS: tuple[tuple[str, str], ...] = (
+    # the simulators and the operator inside the daemon (and so inside pytest), where a test can
+    # reach their fault injection directly; no SCHED_FIFO for the test process
+    ("own_process = true                          # the simulators",
+     "own_process = false                         # the simulators"),
+    ("own_process = true                          # the scripted operator",
+     "own_process = false                         # the scripted operator"),
+    ("sched_fifo_priority = 40", "# sched_fifo_priority = 40"),
+    # in-process the simulators share pytest's GIL with the daemon: wider staleness margins so
+    # a loaded machine does not fault a test about something else (the reactions under test
+    # are far slower than this)
+    ('quiet_s = 0.1 }', 'quiet_s = 0.1, stale_after_s = 0.3 }'),
+    ('channel = "sim:ft" }', 'channel = "sim:ft", stale_after_s = 0.1 }'),
+    ("auto_enable = true ",
+     "joint_state_max_age_s = 0.3\nwrench_max_age_s = 0.1\nft_loss_s = 0.3\nauto_enable = true "),
+)
+"""The in-process layout: the packaged simulated rig with its simulators inside the daemon."""
+
+
 def sim_config(tmp: Path, prefix: str, *replace: tuple[str, str]) -> config.Config:
-    """The packaged simulated rig on a free loopback port and ``tmp`` as state directory."""
+    """The packaged simulated rig, in-process, on a free loopback port, ``tmp`` as state dir."""
     port = free_loopback_port()
     text = config.default_sim_text()
     for old, new in (('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{port}"]'),
                      ('prefix = "teleopd/sim"', f'prefix = "{prefix}"'),
                      ('state_dir = "~/.local/state/teleopd-sim"', f'state_dir = "{tmp}"'),
-                     # in-process the simulators share pytest's GIL with the daemon: wider
-                     # staleness margins so a loaded machine does not fault a test about
-                     # something else (the reactions under test are far slower than this)
-                     ('quiet_s = 0.1, stale_after_s = 0.1', 'quiet_s = 0.1, stale_after_s = 0.3'),
-                     ("joint_state_max_age_s = 0.1", "joint_state_max_age_s = 0.3"),
-                     *replace):
+                     *INPROCESS, *replace):
         assert old in text, old
         text = text.replace(old, new)
     return config.loads(text, f"{prefix.replace('/', '-')}.toml")

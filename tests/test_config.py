@@ -119,3 +119,22 @@ class TestTypedSections:
             config.loads(text, "t.toml")
         msg = str(exc.value)
         assert "arm.driver = 'schunk-powerball-smpx'" in msg and "schunk-powerball-smp" in msg
+
+
+def test_tick_phases_keep_the_loop_tasks_apart() -> None:
+    """Default rates: the F/T ticks fall 1 ms from every arm tick, thermometer and status 0.5 ms
+    from both (each phase within its own period)."""
+    from teleopd.app.config import RatesConfig
+    r = RatesConfig()
+    ph = r.phases_s()
+    periods = {"arm_control": 1 / r.arm_hz, "ft": 1 / r.ft_hz, "thermometer": 1 / r.thermometer_hz,
+               "status": 0.25}
+    slots = {n: {round((ph[n] + k * periods[n]) * 1e6) for k in range(round(0.5 / periods[n]))}
+             for n in ph}
+    assert all(0 <= ph[n] < periods[n] for n in ph)
+
+    def gap(a: str, b: str) -> int:
+        return min(abs(x - y) for x in slots[a] for y in slots[b])
+    assert gap("arm_control", "ft") == 1000
+    assert min(gap("thermometer", "arm_control"), gap("thermometer", "ft")) >= 500
+    assert min(gap("status", "arm_control"), gap("status", "ft")) >= 500

@@ -267,7 +267,7 @@ def test_unknown_driver_lists_installed(tmp_path: Path) -> None:
 def test_nested_option_error_names_path(tmp_path: Path) -> None:
     """A bad driver option is reported with its full key path."""
     f = tmp_path / "bad.toml"
-    good = 'channel = "sim:ft", stale_after_s = 0.1 }'
+    good = 'channel = "sim:ft" }'
     assert good in default_sim_text()
     f.write_text(default_sim_text().replace(good, good[:-2] + ', bitrate = "fast" }'))
     out = subprocess.run([sys.executable, "-m", "teleopd.app.cli", "check-config", str(f)],

@@ -61,6 +61,21 @@ class RatesConfig(_Strict):
     # device simulators share the process and its GIL, turns it off (teleopd/data/sim.toml).
     ticker_spin_s: float = pydantic.Field(0.0002, ge=0, le=0.001)
 
+    def phases_s(self) -> dict[str, float]:
+        """
+        Each ticker's phase on the monotonic clock's grid of its period, so that the tasks of the
+        one loop do not wake at the same instant and wait for each other: the arm at 0, the F/T
+        task half an F/T period later (1 ms: between two arm ticks when the arm period is a
+        multiple of it, as 4 ms and 2 ms are), the thermometer and status three quarters of an
+        F/T period after the arm (1.5 ms), clear of both.  With other rates the offsets are a
+        best effort; correctness never depends on them.
+        """
+        ft_period = 1.0 / self.ft_hz
+        out = {"arm_control": 0.0, "ft": ft_period / 2}
+        for name, hz in (("thermometer", self.thermometer_hz), ("status", 4.0)):
+            out[name] = (0.75 * ft_period) % (1.0 / hz)
+        return out
+
 
 class SupervisionConfig(_Strict):
     """What to do when a task fails (the rig is made safe first in every case)."""

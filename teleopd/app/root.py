@@ -252,9 +252,11 @@ async def _stages(b: _Builder) -> AsyncIterator[None]:
                      root.calibration if ft is not None else None)
     rig.cycle = cycle
 
+    phases = root.rates.phases_s()
+
     def ticker(name: str, rate_hz: float) -> Ticker:
         t = Ticker(name, rate_hz, backend=root.rates.ticker_backend,
-                   spin_s=root.rates.ticker_spin_s)
+                   spin_s=root.rates.ticker_spin_s, phase_s=phases.get(name, 0.0) % (1.0 / rate_hz))
         rig.tickers[name] = t
         return t
 
@@ -335,7 +337,8 @@ async def _services(b: _Builder) -> AsyncIterator[None]:
     register_admin(admin, status=view.status, cycle=cycle, requests=ch.requests,
                    calibration=calibration)
     st_ports = status.StatusPorts(
-        ticker=Ticker("status", 4.0, backend=root.rates.ticker_backend, spin_s=0.0),
+        ticker=Ticker("status", 4.0, backend=root.rates.ticker_backend, spin_s=0.0,
+                      phase_s=root.rates.phases_s()["status"]),
         notifier=rig.notifier, period_s=root.rates.status_period_s,
         unhealthy_control_task=view.unhealthy_control_task, summary=view.summary,
         publish=lambda: _offer(stream, view))

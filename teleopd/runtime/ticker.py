@@ -73,6 +73,7 @@ class Ticker:
         loop: asyncio.AbstractEventLoop | None = None,
         spin_s: float | None = None,
         window: int = 4096,
+        phase_s: float | None = None,
     ) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 20_000):
             raise ConfigError(f"ticker {name}: rate_hz={rate_hz!r} must be in (0, 20000]")
@@ -82,9 +83,12 @@ class Ticker:
             raise ConfigError(f"ticker {name}: spin_s={spin_s!r} must be in [0, 0.05] s")
         if window < 16:
             raise ConfigError(f"ticker {name}: window={window} must be >= 16 samples")
+        if phase_s is not None and not (math.isfinite(phase_s) and 0 <= phase_s < 1.0 / rate_hz):
+            raise ConfigError(f"ticker {name}: phase_s={phase_s!r} must be in [0, one period)")
         self.name = name
         self.rate_hz = float(rate_hz)
         self.period_ns = round(1e9 / rate_hz)
+        self._phase_ns = None if phase_s is None else round(phase_s * 1e9)
         self._clock_ns = clock_ns
         self._loop = loop
         self._spin_s = spin_s
@@ -141,7 +145,9 @@ class Ticker:
 
     def start(self, first_deadline_ns: int | None = None) -> None:
         """
-        Fix the schedule (default: one period from now) and arm the timer; called by the first
+        Fix the schedule (default: one period from now; with ``phase_s``, the first slot at least
+        a period away on the grid ``k * period + phase`` of the clock, so tickers sharing that
+        grid keep fixed offsets from each other) and arm the timer; called by the first
         iteration when not called before.  Needs the loop (running, or passed as ``loop``).
         """
         if self.closed:
@@ -150,7 +156,13 @@ class Ticker:
             return
         if self._loop is None:
             self._loop = asyncio.get_running_loop()
-        t0 = self._clock_ns() + self.period_ns if first_deadline_ns is None else first_deadline_ns
+        if first_deadline_ns is not None:
+            t0 = first_deadline_ns
+        else:
+            t0 = self._clock_ns() + self.period_ns
+            if self._phase_ns is not None:
+                p = self.period_ns
+                t0 = -(-(t0 - self._phase_ns) // p) * p + self._phase_ns   # next grid slot
         if self.backend == "timerfd":
             try:
                 self._arm_timerfd(t0)

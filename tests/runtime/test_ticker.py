@@ -90,6 +90,23 @@ class TestSchedule:
         assert tick.lateness_ns == tick.woke_ns - tick.deadline_ns
 
 
+    def test_phase_puts_every_deadline_on_its_grid(self, backend: str) -> None:
+        """With phase_s the deadlines sit at k * period + phase of the clock, so an arm ticker
+        (4 ms, phase 0) and an F/T ticker (2 ms, phase 1 ms) never wake at the same instant."""
+        arm = Ticker("arm", 250, backend=backend, phase_s=0.0)  # type: ignore[arg-type]
+        ft = Ticker("ft", 500, backend=backend, phase_s=0.001)  # type: ignore[arg-type]
+
+        async def both() -> tuple[list[Tick], list[Tick]]:
+            return await asyncio.gather(collect(arm, 10), collect(ft, 20))
+
+        a, f = run(both)
+        assert all(tk.deadline_ns % 4_000_000 == 0 for tk in a)
+        assert all(tk.deadline_ns % 2_000_000 == 1_000_000 for tk in f)
+        gap = min(abs(x.deadline_ns - y.deadline_ns) for x in a for y in f)
+        assert gap == 1_000_000
+        with pytest.raises(ConfigError, match="phase_s"):
+            Ticker("bad", 500, backend=backend, phase_s=0.002)  # type: ignore[arg-type]
+
     def test_concurrent_wait_is_refused(self, backend: str) -> None:
         """Two tasks cannot share one ticker: the second wait() raises instead of stealing."""
         t = Ticker("t", 100, backend=backend)  # type: ignore[arg-type]

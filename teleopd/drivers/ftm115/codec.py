@@ -10,6 +10,7 @@ drop it.  CAN ID = ``(base_id << 4) | opcode``; every multi-byte field is big-en
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import struct
 from collections.abc import Sequence
@@ -95,9 +96,12 @@ def opcode_of(base_id: int, arbitration_id: int) -> int | None:
     return arbitration_id & 0xF
 
 
+@functools.lru_cache(maxsize=256)
 def status_names(status: int) -> tuple[str, ...]:
-    """Names of the set status bits (lower-case, stable: used in fault names)."""
-    return tuple(s.name.lower() for s in Status if s.name is not None and status & s)
+    """Names of the set status bits (lower-case, stable: used in fault names).  Memoized: the
+    arm tick asks for the sensor's faults 250 times a second, and Flag arithmetic is slow."""
+    status = int(status)
+    return tuple(s.name.lower() for s in Status if s.name is not None and status & int(s))
 
 
 def is_saturated(gauges: Sequence[int]) -> bool:

@@ -54,6 +54,12 @@ _MAX_VEL_RAD_S = 20.0            # far above any Powerball joint (~1 rad/s),
 _MAX_ACC_RAD_S2 = 500.0          # and its acceleration: float bits read as mdeg are ~1e6 rad
 
 
+# plain ints for the per-frame / per-tick tests: ``int & IntFlag`` goes through enum's Python
+# ``__rand__`` (~2 µs a call, several thousand calls a second)
+_MOVING = int(StateBit.MOVING)
+_BRAKE = int(StateBit.BRAKE)
+_ERROR = int(StateBit.ERROR)
+
 class PowerballSmpConfig(DriverConfig):
     """Options of the ``powerball-smp`` driver (``[arm.options]``)."""
 
@@ -261,8 +267,8 @@ class PowerballSmp(ArmDriver):
             t_ns=oldest, seq=self._seq,
             position=(js[0].pos, js[1].pos, js[2].pos, js[3].pos, js[4].pos, js[5].pos),
             velocity=(js[0].vel, js[1].vel, js[2].vel, js[3].vel, js[4].vel, js[5].vel),
-            moving=any(j.state & StateBit.MOVING for j in js),
-            brakes_on=any(j.state & StateBit.BRAKE for j in js),
+            moving=any(j.state & _MOVING for j in js),
+            brakes_on=any(j.state & _BRAKE for j in js),
             faults=tuple(self._faults))
 
     def _write_command(self, cmd: JointCommand) -> JointCommand:
@@ -432,7 +438,7 @@ class PowerballSmp(ArmDriver):
                         f"{s.velocity_rad_s:.3f} rad/s: outside what the joint can do")
             return
         j.pos, j.vel, j.state, j.t_ns = s.position_rad, s.velocity_rad_s, s.state, now
-        if s.state & StateBit.ERROR and s.error != smp.NO_ERROR and now > j.ack_until_ns:
+        if s.state & _ERROR and s.error != smp.NO_ERROR and now > j.ack_until_ns:
             j.error = s.error
             self._fault(f"joint{j.index + 1}:{smp.error_name(s.error)}",
                         f"node {j.node_id} state byte 0x{s.state:02X}")

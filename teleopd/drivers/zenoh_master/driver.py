@@ -109,11 +109,16 @@ class ZenohMaster(MasterLink):
         self._subs.append(s.declare_subscriber(self.key("state"), self._on_state))
 
     async def _start(self) -> None:
-        """Feedback flows: express, REAL_TIME, DROP (a late spring is worse than a lost one)."""
+        """
+        Feedback flows: REAL_TIME, DROP (a late spring is worse than a lost one).  Not
+        ``express``: an express put writes the socket in the caller, holding the control loop
+        ~20 µs per message at the F/T rate; queued, zenoh's TX thread writes it as soon as it
+        wakes, with the same loopback latency (p50 ~0.26 ms either way, measured here).
+        """
         self._pub = self._require_session().declare_publisher(
             self.key("feedback"), encoding=zenoh.Encoding.ZENOH_BYTES,
             congestion_control=zenoh.CongestionControl.DROP,
-            priority=zenoh.Priority.REAL_TIME, express=True)
+            priority=zenoh.Priority.REAL_TIME, express=False)
 
     async def _stop(self) -> None:
         """Release the springs ("off", zero stiffness) so no stale force stays on the operator."""
