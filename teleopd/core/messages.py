@@ -105,6 +105,7 @@ class Feedback(Message, frozen=True, gc=False, kw_only=True):
     mode: str = "free"         # "free" | "contact" | "hold" | "off"
     echo_seq: int = 0          # master_seq of the newest master sample seen
     echo_t_ns: int = 0
+    wrench_t_ns: int = 0       # acquisition stamp of the wrench the springs come from (0: none)
 
 
 class GripperCommand(Message, frozen=True, gc=False, kw_only=True):

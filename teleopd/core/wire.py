@@ -85,6 +85,10 @@ class FeedbackWire(msgspec.Struct, frozen=True, kw_only=True):
     mode: Literal["free", "contact", "hold", "off"] = "free"
     echo_seq: _I64 = 0
     echo_t_ns: _I64 = 0
+    # acquisition stamp of the F/T sample these springs were computed from (the daemon's
+    # monotonic clock, ns; 0 when there was none): how old the force is, for a master that
+    # keeps the coupling passive under delay, and for bench/bench_latency.py
+    wrench_t_ns: _I64 = 0
 
 
 _enc = msgspec.msgpack.Encoder()
@@ -188,7 +192,8 @@ def feedback_to_wire(fb: Feedback, *, seq: int, t_ns: int) -> FeedbackWire:
         raise WireError("range", f"feedback: mode {fb.mode!r} not in {FEEDBACK_MODES}")
     return FeedbackWire(version=WIRE_VERSION, seq=seq, t_ns=t_ns, stiffness=vec6(fb.stiffness),
                         offset=vec6(fb.offset), mode=_mode(fb.mode),
-                        echo_seq=max(0, fb.echo_seq), echo_t_ns=max(0, fb.echo_t_ns))
+                        echo_seq=max(0, fb.echo_seq), echo_t_ns=max(0, fb.echo_t_ns),
+                        wrench_t_ns=max(0, fb.wrench_t_ns))
 
 
 def encode_feedback(msg: FeedbackWire) -> bytes:

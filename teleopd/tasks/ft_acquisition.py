@@ -2,17 +2,20 @@
 Force-torque acquisition at the F/T rate (500 Hz): poll -> raw -> calibrated, filtered,
 compensated wrench in the BASE frame -> channel.
 
-The reply to the poll sent at tick k is read at tick k+1 (an FTM115 sample takes ~1.1 ms on
-the 250 kbit/s bus), so a tick never waits on the bus.  A new calibration (from the calibration
+Each tick polls, then awaits the reply on the bus's fd (the loop runs the other tasks
+meanwhile) for up to 3/4 of a period, so the wrench and the springs built from it leave as soon
+as the sample is on the bus (an FTM115 sample takes ~1.1 ms on the 250 kbit/s bus); a reply
+later than that is read at the next tick, as with a driver that has no fd (read, then poll).  A new calibration (from the calibration
 service) arrives on its channel and is applied between two samples.
 """
 
 from __future__ import annotations
 
+import asyncio
 import time
 from dataclasses import dataclass
 
-from teleopd.core.messages import Frame, JointCommand, JointState, Temperature, Wrench
+from teleopd.core.messages import Frame, FtRaw, JointCommand, JointState, Temperature, Wrench
 from teleopd.drivers.contracts.ft import ForceTorqueDriver
 from teleopd.pipeline.ft.model import FtCalibration
 from teleopd.pipeline.ft.stage import FtPipeline
@@ -35,11 +38,39 @@ class FtPorts:
     has_calibration: Cell[bool]        # written here
 
 
+def _wake(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+async def _reply(ft: ForceTorqueDriver, fd: int, timeout_s: float) -> FtRaw | None:
+    """Wait (without blocking the loop) until the sample just polled is complete, at most
+    ``timeout_s``; a later reply is picked up by the next tick's ``read()``."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while True:
+        fut: asyncio.Future[None] = loop.create_future()
+        loop.add_reader(fd, _wake, fut)
+        try:
+            async with asyncio.timeout_at(deadline):
+                await fut
+        except TimeoutError:
+            return ft.read()
+        finally:
+            loop.remove_reader(fd)
+        raw = ft.read()
+        if raw is not None:
+            return raw
+
+
 async def run(p: FtPorts) -> None:
     pipe = p.pipeline
     applied = p.calibration.peek()
     p.has_calibration.publish(pipe.calibration is not None)
     raw_seq = 0
+    fd = p.ft.reply_fd()
+    # the reply is awaited for up to 3/4 of a period: the next poll is never delayed
+    reply_wait_s = 0.75 * p.ticker.period_s
     try:
         async for tick in p.ticker:
             t0 = time.perf_counter_ns()
@@ -48,8 +79,14 @@ async def run(p: FtPorts) -> None:
                 pipe.set_calibration(cal)
                 applied = cal
                 p.has_calibration.publish(True)
-            raw = p.ft.read()
+            raw = p.ft.read()      # a reply that came too late for its own tick
             p.ft.poll()
+            if raw is None and fd is not None:
+                # same-tick reply: the wrench (and the springs) go out as soon as the sample
+                # is on the bus, not a period later; the wait is not counted as step time
+                waited = time.perf_counter_ns()
+                raw = await _reply(p.ft, fd, reply_wait_s)
+                t0 += time.perf_counter_ns() - waited
             if raw is not None:
                 js = p.joints.latest(p.joint_state_max_age_s)
                 w = pipe(raw, js.value if js is not None else None, p.temperature.peek(),

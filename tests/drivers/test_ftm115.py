@@ -12,6 +12,7 @@ import uuid
 import time
 from collections.abc import Callable, Coroutine, Iterator
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any, TypeVar
 
 import can
@@ -630,3 +631,40 @@ async def pump_thermo(drv: Any, seconds: float) -> list[Any]:
             out.append(t)
         await asyncio.sleep(0.005)
     return out
+
+
+class TestSameTickReply:
+    """The F/T task reads a polled sample in the tick that asked for it (tasks/ft_acquisition)."""
+
+    def test_reply_awaited_on_the_bus_fd(self, model: RigModel, tmp_path: Path) -> None:
+        from teleopd.tasks.ft_acquisition import _reply
+        bus_dir = str(tmp_path / "ft")
+        sim = Ftm115Simulator(model, {"interface": "teleopd-unix", "channel": bus_dir})
+        sim.start()
+        drv = Ftm115("ft", Ftm115Config(interface="teleopd-unix", channel=bus_dir))
+
+        async def scenario() -> list[tuple[int, FtRaw | None]]:
+            await up(drv)
+            assert drv.reply_fd() is not None
+            out = []
+            for _ in range(20):
+                drv.read()                       # nothing left over from an earlier poll
+                t_poll = time.monotonic_ns()
+                drv.poll()
+                out.append((t_poll, await _reply(drv, drv.reply_fd() or -1, 0.5)))
+            return out
+
+        try:
+            got = run(scenario())
+        finally:
+            run(drv.close())
+            sim.stop()
+        assert all(s is not None for _, s in got)
+        # each sample is the answer to its own poll: stamped after it, within the wait
+        assert all(t < s.t_ns < t + int(0.5e9) for t, s in got if s is not None)
+        assert len({s.seq for _, s in got if s is not None}) == 20
+
+    def test_no_fd_on_a_virtual_bus(self, make: Callable[..., tuple[Ftm115Simulator, Ftm115]]) -> None:
+        _, drv = make()
+        run(up(drv))
+        assert drv.reply_fd() is None

@@ -23,6 +23,12 @@ class ForceTorqueDriver(Driver):
     def poll(self) -> None:
         """Request the next sample (polled sensors); non-blocking."""
 
+    def reply_fd(self) -> int | None:
+        """A file descriptor that turns readable when a reply may have arrived (the CAN bus's
+        ``fileno()``), so the task can read a polled sample in the tick that asked for it
+        instead of the next one; None when the transport has none (then read-then-poll)."""
+        return None
+
     def faults(self) -> tuple[str, ...]:
         """Named faults now: the part of ``health()`` the control tick checks, so a driver
         should answer it without building the whole health report."""

@@ -348,6 +348,17 @@ class Ftm115(ForceTorqueDriver):
             return False
         return True
 
+    def reply_fd(self) -> int | None:
+        """The bus's fd (socketcan, teleopd-unix); None for buses without one (``virtual``)."""
+        bus = self._bus
+        if bus is None:
+            return None
+        try:
+            fd = bus.fileno()
+        except (NotImplementedError, OSError, AttributeError):
+            return None
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
     def _recv_nowait(self, bus: can.BusABC) -> can.Message | None:
         try:
             return bus.recv(timeout=0.0)

@@ -67,7 +67,7 @@ class SpringMapper:
         if wrench is None or not engaged:
             return Feedback(t_ns=t_ns, seq=self._seq, stiffness=ZERO6, offset=ZERO6,
                             mode="off" if wrench is None else "free", echo_seq=echo,
-                            echo_t_ns=echo_t)
+                            echo_t_ns=echo_t, wrench_t_ns=wrench.t_ns if wrench is not None else 0)
         f = self.frames.contact_to_master(wrench.force)
         t = self.frames.torque_to_master(wrench.torque)
         vals = (f[0], f[1], f[2], t[0], t[1], t[2])
@@ -78,4 +78,4 @@ class SpringMapper:
             for i in range(6))
         mode = "contact" if any(x > 0 for x in k) else "free"
         return Feedback(t_ns=t_ns, seq=self._seq, stiffness=k, offset=(o0, o1, o2, o3, o4, o5),
-                        mode=mode, echo_seq=echo, echo_t_ns=echo_t)
+                        mode=mode, echo_seq=echo, echo_t_ns=echo_t, wrench_t_ns=wrench.t_ns)
