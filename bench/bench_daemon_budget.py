@@ -95,7 +95,8 @@ def build_config(layout: str, port: int, prefix: str, state_dir: Path) -> str:
         return text
     if layout == "own-nort":
         for old, new in (("sched_fifo_priority = 40", "# sched_fifo_priority = 40"),
-                         ("realtime = { sched_fifo_priority = 20 }", "# realtime = { sched_fifo_priority = 20 }"),
+                         ("realtime = { sched_fifo_priority = 20, switch_interval_s = 0.0005 }",
+                          "realtime = { switch_interval_s = 0.0005 }"),
                          ("realtime = { sched_fifo_priority = 10 }", "# realtime = { sched_fifo_priority = 10 }")):
             text = _sub(text, old, new)
         return text
@@ -114,8 +115,8 @@ INLINE: tuple[tuple[str, str], ...] = (
     ("sched_fifo_priority = 40", "# sched_fifo_priority = 40"),
     ('quiet_s = 0.1 }', 'quiet_s = 0.1, stale_after_s = 0.1 }'),
     ('channel = "sim:ft" }', 'channel = "sim:ft", stale_after_s = 0.1 }'),
-    ("auto_enable = true ",
-     "joint_state_max_age_s = 0.1\nwrench_max_age_s = 0.1\nft_loss_s = 0.3\nauto_enable = true "),
+    ("joint_state_max_age_s = 0.03", "joint_state_max_age_s = 0.1"),
+    ("wrench_max_age_s = 0.05", "wrench_max_age_s = 0.1\nft_loss_s = 0.3"),
 )
 
 

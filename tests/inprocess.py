@@ -30,8 +30,8 @@ INPROCESS: tuple[tuple[str, str], ...] = (
     # are far slower than this)
     ('quiet_s = 0.1 }', 'quiet_s = 0.1, stale_after_s = 0.3 }'),
     ('channel = "sim:ft" }', 'channel = "sim:ft", stale_after_s = 0.1 }'),
-    ("auto_enable = true ",
-     "joint_state_max_age_s = 0.3\nwrench_max_age_s = 0.1\nft_loss_s = 0.3\nauto_enable = true "),
+    ("joint_state_max_age_s = 0.03", "joint_state_max_age_s = 0.3"),
+    ("wrench_max_age_s = 0.05", "wrench_max_age_s = 0.1\nft_loss_s = 0.3"),
 )
 """The in-process layout: the packaged simulated rig with its simulators inside the daemon."""
 

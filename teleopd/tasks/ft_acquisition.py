@@ -15,12 +15,16 @@ import asyncio
 import time
 from dataclasses import dataclass
 
+import structlog
+
 from teleopd.core.messages import Frame, FtRaw, JointCommand, JointState, Temperature, Wrench
 from teleopd.drivers.contracts.ft import ForceTorqueDriver
 from teleopd.pipeline.ft.model import FtCalibration
 from teleopd.pipeline.ft.stage import FtPipeline
 from teleopd.runtime.channels import Cell, Latest
 from teleopd.runtime.ticker import Ticker
+
+log = structlog.get_logger(__name__, task="ft")
 
 
 @dataclass(frozen=True)
@@ -67,10 +71,26 @@ async def run(p: FtPorts) -> None:
     pipe = p.pipeline
     applied = p.calibration.peek()
     p.has_calibration.publish(pipe.calibration is not None)
-    raw_seq = 0
     fd = p.ft.reply_fd()
     # the reply is awaited for up to 3/4 of a period: the next poll is never delayed
     reply_wait_s = 0.75 * p.ticker.period_s
+    log.info("ft_reply_mode", mode="same_tick" if fd is not None else "next_tick",
+             wait_ms=round(reply_wait_s * 1e3, 2) if fd is not None else None)
+    raw_seq = 0
+
+    def process(raw: FtRaw, tick_ns: int) -> None:
+        nonlocal raw_seq
+        js = p.joints.latest(p.joint_state_max_age_s)
+        w = pipe(raw, js.value if js is not None else None, p.temperature.peek(),
+                 p.commands.peek(), tick_ns)
+        f = pipe.last_raw_flange
+        raw_seq += 1
+        p.ft_raw.publish(Wrench(t_ns=raw.t_ns, seq=raw_seq, frame=Frame.FLANGE,
+                                force=(f[0], f[1], f[2]), torque=(f[3], f[4], f[5]),
+                                saturated=raw.saturated))
+        if w is not None:
+            p.wrench.publish(w)
+
     try:
         async for tick in p.ticker:
             t0 = time.perf_counter_ns()
@@ -79,25 +99,18 @@ async def run(p: FtPorts) -> None:
                 pipe.set_calibration(cal)
                 applied = cal
                 p.has_calibration.publish(True)
-            raw = p.ft.read()      # a reply that came too late for its own tick
+            late = p.ft.read()     # a reply that came too late for its own tick (or no fd)
             p.ft.poll()
-            if raw is None and fd is not None:
+            if late is not None:
+                process(late, tick.deadline_ns)
+            if fd is not None:
                 # same-tick reply: the wrench (and the springs) go out as soon as the sample
                 # is on the bus, not a period later; the wait is not counted as step time
                 waited = time.perf_counter_ns()
-                raw = await _reply(p.ft, fd, reply_wait_s)
+                fresh = await _reply(p.ft, fd, reply_wait_s)
                 t0 += time.perf_counter_ns() - waited
-            if raw is not None:
-                js = p.joints.latest(p.joint_state_max_age_s)
-                w = pipe(raw, js.value if js is not None else None, p.temperature.peek(),
-                         p.commands.peek(), tick.deadline_ns)
-                f = pipe.last_raw_flange
-                raw_seq += 1
-                p.ft_raw.publish(Wrench(t_ns=raw.t_ns, seq=raw_seq, frame=Frame.FLANGE,
-                                        force=(f[0], f[1], f[2]), torque=(f[3], f[4], f[5]),
-                                        saturated=raw.saturated))
-                if w is not None:
-                    p.wrench.publish(w)
+                if fresh is not None:
+                    process(fresh, tick.deadline_ns)
             p.ticker.record_step(time.perf_counter_ns() - t0)
     finally:
         p.ticker.close()
