@@ -113,10 +113,6 @@ INLINE: tuple[tuple[str, str], ...] = (
     ("own_process = true                          # the scripted operator",
      "own_process = false                         # the scripted operator"),
     ("sched_fifo_priority = 40", "# sched_fifo_priority = 40"),
-    ('quiet_s = 0.1 }', 'quiet_s = 0.1, stale_after_s = 0.1 }'),
-    ('channel = "sim:ft" }', 'channel = "sim:ft", stale_after_s = 0.1 }'),
-    ("joint_state_max_age_s = 0.03", "joint_state_max_age_s = 0.1"),
-    ("wrench_max_age_s = 0.05", "wrench_max_age_s = 0.1\nft_loss_s = 0.3"),
 )
 
 

@@ -28,10 +28,8 @@ INPROCESS: tuple[tuple[str, str], ...] = (
     # in-process the simulators share pytest's GIL with the daemon: wider staleness margins so
     # a loaded machine does not fault a test about something else (the reactions under test
     # are far slower than this)
-    ('quiet_s = 0.1 }', 'quiet_s = 0.1, stale_after_s = 0.3 }'),
-    ('channel = "sim:ft" }', 'channel = "sim:ft", stale_after_s = 0.1 }'),
-    ("joint_state_max_age_s = 0.03", "joint_state_max_age_s = 0.3"),
-    ("wrench_max_age_s = 0.05", "wrench_max_age_s = 0.1\nft_loss_s = 0.3"),
+    ('quiet_s = 0.1, stale_after_s = 0.1 }', 'quiet_s = 0.1, stale_after_s = 0.3 }'),
+    ("joint_state_max_age_s = 0.1", "joint_state_max_age_s = 0.3"),
 )
 """The in-process layout: the packaged simulated rig with its simulators inside the daemon."""
 

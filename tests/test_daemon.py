@@ -237,6 +237,13 @@ class TestDaemonEndToEnd:
         closed = [i for i, e in enumerate(events) if e == "driver_closed"]
         assert closed and min(closed) > i_stop
         assert events[-1] == "daemon_stopped"
+        # the simulated rig and the scripted operator ran as processes of their own: both gone
+        kids = {e["child"]: e["pid"] for e in daemon.log_events() if e.get("event") == "child_started"}
+        assert set(kids) == {"sim", "operator"}
+        for name, pid in kids.items():
+            stat = Path(f"/proc/{pid}/stat")
+            alive = stat.exists() and stat.read_text().split(") ")[1][0] != "Z"
+            assert not alive, f"{name} process {pid} still running after the daemon exited"
 
 
 def test_bad_config_names_key(tmp_path: Path) -> None:
@@ -267,7 +274,7 @@ def test_unknown_driver_lists_installed(tmp_path: Path) -> None:
 def test_nested_option_error_names_path(tmp_path: Path) -> None:
     """A bad driver option is reported with its full key path."""
     f = tmp_path / "bad.toml"
-    good = 'channel = "sim:ft" }'
+    good = 'channel = "sim:ft", stale_after_s = 0.1 }'
     assert good in default_sim_text()
     f.write_text(default_sim_text().replace(good, good[:-2] + ', bitrate = "fast" }'))
     out = subprocess.run([sys.executable, "-m", "teleopd.app.cli", "check-config", str(f)],
