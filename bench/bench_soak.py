@@ -40,6 +40,7 @@ HOG = "while True: pass"
 REAL_LIMITS = (   # the simulated rig's staleness -> the real rig's (etc/teleopd.toml, defaults)
     ('quiet_s = 0.1, stale_after_s = 0.1 }', 'quiet_s = 0.1, stale_after_s = 0.03 }'),
     ('channel = "sim:ft", stale_after_s = 0.1 }', 'channel = "sim:ft", stale_after_s = 0.05 }'),
+    ("master_max_age_s = 0.1", "master_max_age_s = 0.05"),
     ("joint_state_max_age_s = 0.1", "joint_state_max_age_s = 0.02"),
     ("wrench_max_age_s = 0.1", "wrench_max_age_s = 0.02"),
     ("ft_loss_s = 0.3", "ft_loss_s = 0.1"),
