@@ -5,8 +5,9 @@ compensated wrench in the BASE frame -> channel.
 Each tick polls, then awaits the reply on the bus's fd (the loop runs the other tasks
 meanwhile) for up to 3/4 of a period, so the wrench and the springs built from it leave as soon
 as the sample is on the bus (an FTM115 sample takes ~1.1 ms on the 250 kbit/s bus); a reply
-later than that is read at the next tick, as with a driver that has no fd (read, then poll).  A new calibration (from the calibration
-service) arrives on its channel and is applied between two samples.
+later than that is read at the next tick, as with a driver that has no fd (read, then poll).
+A new calibration (from the calibration service) arrives on its channel and is applied between
+two samples.
 """
 
 from __future__ import annotations
