@@ -441,7 +441,12 @@ def report(results: list[Result], seconds: float) -> None:
         print(f"  {r.layout:<9} {verdict}")
 
 
+def _interrupt(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")   # run the finally: the daemon and its children
+
+
 def main() -> int:
+    signal.signal(signal.SIGTERM, _interrupt)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--seconds", type=float, default=None, help="measurement window (default 60)")
     ap.add_argument("--quick", action="store_true", help="15 s window")

@@ -23,7 +23,7 @@ process heard at or before that stamp.  Latency = feedback arrival - that frame'
 Targets (issue): master -> command p99 <= one arm period + 1 ms (5 ms at 250 Hz); F/T ->
 feedback p99 <= 2 ms.
 
-    .venv/bin/python bench/bench_latency.py [--quick] [--steps N]
+    .venv/bin/python bench/bench_latency.py [--quick] [--steps N]   (TELEOPD_BENCH_KEEP=1: keep the log)
 """
 
 from __future__ import annotations
@@ -215,7 +215,12 @@ def wait_state(client: AdminClient, want: set[str], timeout_s: float) -> str:
     raise SystemExit(f"timed out waiting for {want}, last state {s}")
 
 
+def _interrupt(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")   # run the finally: the daemon and its children
+
+
 def main() -> None:
+    signal.signal(signal.SIGTERM, _interrupt)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="60 steps instead of 200")
     ap.add_argument("--steps", type=int, default=None)
@@ -344,7 +349,7 @@ def main() -> None:
                 proc.wait(10)
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
-        if not os.environ.get("KEEP"):
+        if not os.environ.get("TELEOPD_BENCH_KEEP"):   # =1 keeps the config and the daemon log
             shutil.rmtree(tmp, ignore_errors=True)
 
 
