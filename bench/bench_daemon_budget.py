@@ -116,6 +116,15 @@ INLINE: tuple[tuple[str, str], ...] = (
 )
 
 
+def run_dir(tag: str) -> tuple[Path, Path, int, str]:
+    """A fresh temp dir with a ``state`` dir in it, a free loopback port and a unique key prefix:
+    what every benchmark that starts its own daemon needs (never the default 7447 / prefix)."""
+    tmp = Path(tempfile.mkdtemp(prefix=f"td{tag}-"))
+    state = tmp / "state"
+    state.mkdir()
+    return tmp, state, free_loopback_port(), f"teleopd/bench{tag}{os.getpid()}"
+
+
 # -- /proc -----------------------------------------------------------------------------------------
 def cpu_ticks(pid: int) -> int | None:
     """utime + stime of the whole process (all threads), in clock ticks."""

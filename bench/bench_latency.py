@@ -37,15 +37,16 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import can  # noqa: E402
+from bench_daemon_budget import run_dir  # noqa: E402
 import zenoh  # noqa: E402
 
 from teleopd.app.config import default_sim_text  # noqa: E402
@@ -59,7 +60,7 @@ from teleopd.ctl.client import AdminCallError, AdminClient, NoDaemon  # noqa: E4
 from teleopd.drivers.ftm115 import codec as ftc  # noqa: E402
 from teleopd.drivers.powerball_smp import codec as smp  # noqa: E402
 from teleopd.sim.operator import HOME, JOINTS_HOME, TOOL_DOWN  # noqa: E402
-from teleopd.transport.zenoh_link import ZenohConfig, free_loopback_port, open_session  # noqa: E402
+from teleopd.transport.zenoh_link import ZenohConfig, open_session  # noqa: E402
 
 MASTER_HZ = 200.0
 STEP_M = 0.005
@@ -236,11 +237,7 @@ def main() -> None:
     except (OSError, AttributeError):
         sched = "SCHED_OTHER (no permission for FIFO)"
 
-    tmp = Path(tempfile.mkdtemp(prefix="tdlat-"))
-    state = tmp / "state"
-    state.mkdir()
-    port = free_loopback_port()
-    prefix = f"teleopd/benchlat{os.getpid()}"
+    tmp, state, port, prefix = run_dir("lat")
     cfg = tmp / "teleopd.toml"
     cfg.write_text(build_config(port, prefix, state))
     log = tmp / "daemon.log"

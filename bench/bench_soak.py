@@ -19,22 +19,28 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_daemon_budget import CLK_TCK, _status, _stop, build_config, cpu_ticks, descendants, rss_kb  # noqa: E402
+from bench_daemon_budget import (  # noqa: E402
+    CLK_TCK,
+    _status,
+    _stop,
+    build_config,
+    cpu_ticks,
+    descendants,
+    rss_kb,
+    run_dir,
+)
 
 from teleopd.ctl.client import AdminClient  # noqa: E402
-from teleopd.transport.zenoh_link import free_loopback_port  # noqa: E402
 
 BAD_EVENTS = ("arm_fault", "ft_lost", "ft_fault")
 HOG = "while True: pass"
@@ -64,11 +70,7 @@ def main() -> int:
     if args.quick:
         args.minutes = 1.0
 
-    tmp = Path(tempfile.mkdtemp(prefix="tdsoak-"))
-    state = tmp / "state"
-    state.mkdir()
-    port = free_loopback_port()
-    prefix = f"teleopd/soak{os.getpid()}"
+    tmp, state, port, prefix = run_dir("soak")
     cfg = tmp / "teleopd.toml"
     text = build_config("own", port, prefix, state)
     if args.real_limits:
