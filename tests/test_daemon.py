@@ -119,6 +119,7 @@ class TestDaemonEndToEnd:
 
     def test_slave_follows_and_touches_surface(self, daemon: Daemon) -> None:
         """During the press the contact force rises; while tracking the tip error stays small."""
+        _calibrated(daemon)
         st = daemon.wait_status(lambda s: s["control"].get("contact_force_n", 0.0) > 10.0,
                                 30.0, "contact with the virtual surface")
         assert st["daemon"]["state"] == "teleop"
@@ -141,6 +142,7 @@ class TestDaemonEndToEnd:
 
         Runs right after the first contact, while the clutch offset is still the start-up one
         (every later disable/re-engage shifts how deep the scripted press goes)."""
+        _calibrated(daemon)
         seen: list[float] = []
 
         def holding_deep(s: dict[str, Any]) -> bool:
@@ -171,6 +173,7 @@ class TestDaemonEndToEnd:
 
     def test_disable_stops_and_enable_needs_press(self, daemon: Daemon) -> None:
         """disable holds the arm; enable alone does not move it until the deadman is pressed."""
+        _calibrated(daemon)
         assert daemon.call("disable")["state"] == "idle"
         st = daemon.wait_status(lambda s: s["daemon"]["state"] == "idle"
                                 and all(abs(v) < 1e-9 for v in s["control"].get("command_rad_s", [1])),
@@ -216,6 +219,7 @@ class TestDaemonEndToEnd:
 
     def test_calibrate_refused_while_teleoperating(self, daemon: Daemon) -> None:
         """The arc never starts in the middle of teleoperation."""
+        _calibrated(daemon)
         daemon.wait_status(lambda s: s["daemon"]["state"] == "teleop", 20.0, "teleop")
         out = subprocess.run([sys.executable, "-m", "teleopd.ctl.cli", "--connect",
                               daemon.endpoint, "--prefix", PREFIX, "calibrate"],

@@ -304,7 +304,7 @@ async def _stages(b: _Builder) -> AsyncIterator[None]:
             state=ch.state, feedback=ch.feedback)
         rig.tasks.append(("feedback", lambda: feedback.run(fb_ports)))
     st_ports = startup.StartupPorts(auto_enable=root.safety.auto_enable, calibrate=calibrate,
-                                    joints=ch.joints, requests=ch.requests)
+                                    joints=ch.joints, requests=ch.requests, ft_raw=ch.ft_raw)
     rig.tasks.append(("startup", lambda: startup.run(st_ports)))
     rig.status = StatusView(
         rig=root.rig, cycle=cycle, tickers=rig.tickers, drivers=rig.drivers,

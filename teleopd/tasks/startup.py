@@ -5,7 +5,9 @@ One-shot start-up actions, queued to the arm-control task once the arm reports i
 * ``ft_pipeline.calibrate_if_missing`` with no calibration on file: the calibration arc.
 
 Both requests are queued together, so the arm task applies them in the same tick, before the
-state machine sees any deadman press: the operator cannot engage ahead of the arc.
+state machine sees any deadman press: the operator cannot engage ahead of the arc.  The arc is
+asked for only once the F/T sensor has delivered a sample: asked earlier, a sensor still
+starting up (``ft:silent``) refuses it and the rig runs uncalibrated.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from typing import Any
 
 import structlog
 
-from teleopd.core.messages import JointState
+from teleopd.core.messages import JointState, Wrench
 from teleopd.pipeline.control.arm_cycle import Request
 from teleopd.runtime.channels import Bounded, Latest
 
@@ -29,6 +31,7 @@ class StartupPorts:
     calibrate: bool                     # no calibration on file and calibrate_if_missing
     joints: Latest[JointState]
     requests: Bounded[Request]
+    ft_raw: Latest[Wrench] | None = None   # raw F/T samples (ft task): the arc waits for one
     wait_s: float = 10.0
 
 
@@ -41,6 +44,12 @@ async def run(p: StartupPorts) -> None:
     except TimeoutError:
         log.error("startup_actions_skipped", reason=f"no joint state in {p.wait_s:g} s")
         return
+    if p.calibrate and p.ft_raw is not None and p.ft_raw.peek() is None:
+        try:
+            async with asyncio.timeout(p.wait_s):
+                await p.ft_raw.wait_next()
+        except TimeoutError:   # asked anyway: the refusal names the sensor's fault
+            log.error("startup_ft_silent", reason=f"no F/T sample in {p.wait_s:g} s")
     wanted: list[Request] = []
     loop = asyncio.get_running_loop()
     if p.auto_enable:
