@@ -51,7 +51,13 @@ class TestMasterState:
         """The payload is a msgpack map keyed by the documented names (language-neutral)."""
         keys = set(msgspec.msgpack.decode(encode_master_state(sample())))
         assert {"version", "seq", "t_ns", "position", "orientation", "joints", "deadman",
-                "gripper"} == keys
+                "gripper", "master_id"} == keys
+
+    def test_master_id_is_optional(self) -> None:
+        """A version-1 master written before ``master_id`` decodes as anonymous (0)."""
+        fields = msgspec.structs.asdict(sample())
+        del fields["master_id"]
+        assert decode_master_state(msgspec.msgpack.encode(fields)).master_id == 0
 
     def test_unknown_fields_are_ignored(self) -> None:
         """A newer master may add optional fields without breaking this daemon."""

@@ -18,6 +18,8 @@ import msgspec
 Vec3 = tuple[float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]
 Quat = tuple[float, float, float, float]  # (w, x, y, z), unit
+Vec7 = tuple[float, float, float, float, float, float, float]
+ZERO7: Vec7 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 class Frame(enum.StrEnum):
@@ -69,6 +71,7 @@ class MasterState(Message, frozen=True, gc=False, kw_only=True):
     gripper: int = 0           # ring: -1 close, 0 hold, +1 open
     master_seq: int = 0        # sequence number assigned by the master (echoed in feedback)
     master_t_ns: int = 0       # master's own send stamp (its clock), echoed for round trips
+    master_id: int = 0         # the master's identity (wire ``master_id``; 0: anonymous)
 
 
 class FtRaw(Message, frozen=True, gc=False, kw_only=True):
@@ -98,7 +101,16 @@ class Temperature(Message, frozen=True, gc=False, kw_only=True):
 
 
 class Feedback(Message, frozen=True, gc=False, kw_only=True):
-    """Force feedback to the master: per-axis virtual springs (thesis 4.3)."""
+    """
+    Force feedback to the master (thesis 4.2.3, 4.3): virtual springs in MASTER_BASE.
+
+    Cartesian springs: ``stiffness``/``offset`` x, y, z then torsion about x, y, z; the
+    set-point is the handle's current pose displaced by ``offset`` (the thesis's constant
+    10 mm / 0.1 rad along the contact), so the felt force is stiffness·offset.  In ``"hold"``
+    the set-point is instead the absolute ``hold_position``/``hold_orientation``.  Joint springs
+    on the 7 iiwa joints (virtual walls near self-collision, the joint-3 lock) pull joint j
+    towards ``joint_setpoint[j]`` with ``joint_stiffness[j]`` (0: no spring on that joint).
+    """
 
     stiffness: Vec6            # N/m for x,y,z; N·m/rad for the three torsion springs
     offset: Vec6               # m / rad: spring set-point offset along the contact direction
@@ -106,6 +118,12 @@ class Feedback(Message, frozen=True, gc=False, kw_only=True):
     echo_seq: int = 0          # master_seq of the newest master sample seen
     echo_t_ns: int = 0
     wrench_t_ns: int = 0       # acquisition stamp of the wrench the springs come from (0: none)
+    hold_position: Vec3 | None = None      # m, MASTER_BASE: the hold spring's set-point
+    hold_orientation: Quat | None = None   # (w, x, y, z), MASTER_BASE
+    joint_stiffness: Vec7 = ZERO7          # N·m/rad per iiwa joint
+    joint_setpoint: Vec7 = ZERO7           # rad per iiwa joint
+    contact_n: float = 0.0     # |F| of the slave's contact force (N), for displays
+    notice: str = ""           # "" | "retreat" | "force_limit" | "wall": why the hand is pushed
 
 
 class GripperCommand(Message, frozen=True, gc=False, kw_only=True):

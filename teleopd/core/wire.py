@@ -67,6 +67,9 @@ class MasterStateWire(msgspec.Struct, frozen=True, kw_only=True):
     joints: tuple[_F, _F, _F, _F, _F, _F, _F]    # rad, iiwa joints 1..7
     deadman: bool                                # handle held (thesis 4.4)
     gripper: Annotated[int, msgspec.Meta(ge=-1, le=1)] = 0   # ring: -1 close, 0 hold, +1 open
+    # the master's identity, random per master start (0 / absent: anonymous): the daemon binds
+    # to one master while engaged and drops, counts and names samples from any other
+    master_id: _I64 = 0
 
 
 class FeedbackWire(msgspec.Struct, frozen=True, kw_only=True):
@@ -89,6 +92,14 @@ class FeedbackWire(msgspec.Struct, frozen=True, kw_only=True):
     # monotonic clock, ns; 0 when there was none): how old the force is, for a master that
     # keeps the coupling passive under delay, and for bench/bench_latency.py
     wrench_t_ns: _I64 = 0
+    # "hold": the absolute set-point of the stiff hold spring, the handle's pose at release
+    hold_position: tuple[_F, _F, _F] | None = None
+    hold_orientation: tuple[_F, _F, _F, _F] | None = None
+    # joint springs on the 7 iiwa joints (virtual walls, the joint-3 lock): N·m/rad, rad
+    joint_stiffness: tuple[_F, _F, _F, _F, _F, _F, _F] = (0.0,) * 7
+    joint_setpoint: tuple[_F, _F, _F, _F, _F, _F, _F] = (0.0,) * 7
+    contact_n: _F = 0.0                          # |F| of the slave's contact force, N
+    notice: Annotated[str, msgspec.Meta(max_length=32)] = ""   # why the hand is pushed
 
 
 _enc = msgspec.msgpack.Encoder()
@@ -175,7 +186,7 @@ def master_state_from_wire(w: MasterStateWire, *, t_ns: int, seq: int) -> Master
     """Internal message, restamped with the local receive time; the master's stamp is kept."""
     return MasterState(t_ns=t_ns, seq=seq, position=w.position, orientation=w.orientation,
                        joints=w.joints, deadman=w.deadman, gripper=w.gripper,
-                       master_seq=w.seq, master_t_ns=w.t_ns)
+                       master_seq=w.seq, master_t_ns=w.t_ns, master_id=w.master_id)
 
 
 def feedback_to_wire(fb: Feedback, *, seq: int, t_ns: int) -> FeedbackWire:
@@ -183,17 +194,32 @@ def feedback_to_wire(fb: Feedback, *, seq: int, t_ns: int) -> FeedbackWire:
     Wire form of a feedback message; refuses NaN/inf and unknown modes (never sent to a master).
 
     Raises:
-        WireError: non-finite stiffness/offset, negative stiffness or an unknown mode.
+        WireError: non-finite or negative stiffness, non-finite set-points, an unknown mode,
+            or "hold" without its set-point.
     """
-    _check_finite((*fb.stiffness, *fb.offset), "feedback")
-    if min(fb.stiffness) < 0.0:
-        raise WireError("range", "feedback: negative stiffness")
+    _check_feedback_values(fb.stiffness, fb.offset, fb.joint_stiffness, fb.joint_setpoint,
+                           fb.hold_position, fb.hold_orientation, fb.contact_n)
     if fb.mode not in FEEDBACK_MODES:
         raise WireError("range", f"feedback: mode {fb.mode!r} not in {FEEDBACK_MODES}")
+    if fb.mode == "hold" and (fb.hold_position is None or fb.hold_orientation is None):
+        raise WireError("range", "feedback: hold without its set-point")
     return FeedbackWire(version=WIRE_VERSION, seq=seq, t_ns=t_ns, stiffness=vec6(fb.stiffness),
                         offset=vec6(fb.offset), mode=_mode(fb.mode),
                         echo_seq=max(0, fb.echo_seq), echo_t_ns=max(0, fb.echo_t_ns),
-                        wrench_t_ns=max(0, fb.wrench_t_ns))
+                        wrench_t_ns=max(0, fb.wrench_t_ns), hold_position=fb.hold_position,
+                        hold_orientation=fb.hold_orientation,
+                        joint_stiffness=fb.joint_stiffness, joint_setpoint=fb.joint_setpoint,
+                        contact_n=fb.contact_n, notice=fb.notice[:32])
+
+
+def _check_feedback_values(stiffness: tuple[float, ...], offset: tuple[float, ...],
+                           joint_k: tuple[float, ...], joint_sp: tuple[float, ...],
+                           hold_p: tuple[float, ...] | None, hold_q: tuple[float, ...] | None,
+                           contact_n: float) -> None:
+    _check_finite((*stiffness, *offset, *joint_k, *joint_sp, *(hold_p or ()), *(hold_q or ()),
+                   contact_n), "feedback")
+    if min(stiffness) < 0.0 or min(joint_k) < 0.0:
+        raise WireError("range", "feedback: negative stiffness")
 
 
 def encode_feedback(msg: FeedbackWire) -> bytes:
@@ -210,9 +236,8 @@ def decode_feedback(data: bytes) -> FeedbackWire:
     """
     w: FeedbackWire = _decode(_dec_feedback, data, "feedback")
     _check_version(w.version, "feedback")
-    _check_finite((*w.stiffness, *w.offset), "feedback")
-    if min(w.stiffness) < 0.0:
-        raise WireError("range", "feedback: negative stiffness")
+    _check_feedback_values(w.stiffness, w.offset, w.joint_stiffness, w.joint_setpoint,
+                           w.hold_position, w.hold_orientation, w.contact_n)
     return w
 
 

@@ -206,15 +206,18 @@ class TestFeedback:
 
     def test_bad_feedback_is_refused(self, driver: ZenohMaster,
                                      operator: SimulatedOperator) -> None:
-        """NaN springs are counted and never sent to the master."""
+        """NaN springs and a hold without its set-point are counted and never sent."""
         time.sleep(0.1)
         driver.send_feedback(fb(stiffness=(math.nan,) * 6))
         driver.send_feedback(fb(mode="hold"))
+        driver.send_feedback(fb(mode="hold", hold_position=(0.6, 0.0, 0.5),
+                                hold_orientation=(0.0, 0.0, 1.0, 0.0)))
         assert wait_for(lambda: operator.feedback_count >= 1)
         time.sleep(0.05)
         assert 1 == operator.feedback_count
-        assert operator.last_feedback is not None and "hold" == operator.last_feedback.mode
-        assert 1 == driver.health().counters["feedback_rejected"]
+        last = operator.last_feedback
+        assert last is not None and "hold" == last.mode and (0.6, 0.0, 0.5) == last.hold_position
+        assert 2 == driver.health().counters["feedback_rejected"]
 
     def test_stop_releases_springs(self, pair: tuple[ZenohConfig, ZenohConfig]) -> None:
         """stop() sends one 'off' feedback with zero stiffness."""
