@@ -188,7 +188,7 @@ def state_of(client: AdminClient) -> str | None:
 
 
 def wait_calibrated(client: AdminClient, timeout_s: float) -> None:
-    """Enabled, with a compensated wrench flowing (springs not "off"): the arc is done."""
+    """Enabled, with a compensated wrench flowing: the arc is done."""
     end = time.monotonic() + timeout_s
     s: dict[str, Any] = {}
     while time.monotonic() < end:
@@ -196,7 +196,7 @@ def wait_calibrated(client: AdminClient, timeout_s: float) -> None:
         state = s.get("daemon", {}).get("state")
         if state == "fault":
             raise SystemExit(f"daemon in fault: {s['daemon']}")
-        if state == "enabled" and s.get("feedback", {}).get("mode") not in (None, "off"):
+        if state == "enabled" and "contact_force_n" in s.get("control", {}):
             return
         time.sleep(0.2)
     raise SystemExit(f"timed out waiting for the start-up calibration: {s.get('daemon')} "

@@ -23,6 +23,7 @@ import pydantic
 from teleopd.core.errors import ConfigError
 from teleopd.drivers import registry
 from teleopd.drivers.registry import format_validation_error
+from teleopd.pipeline.control.contact_guard import GuardConfig
 from teleopd.pipeline.control.feedback import FeedbackConfig
 from teleopd.pipeline.control.joint_control import ControlConfig
 from teleopd.pipeline.control.mapping import MappingConfig
@@ -98,6 +99,8 @@ class SafetyConfig(_Strict):
     # (without force feedback, status shows why); "continue" only switches the feedback off
     on_ft_loss: Literal["disengage", "continue"] = "disengage"
     ft_loss_s: float = pydantic.Field(0.1, gt=0)
+    # the slave's force limit, collision retreat and keep-out boxes (thesis 4.3.2)
+    contact: GuardConfig = GuardConfig()
 
 
 class LoggingConfig(_Strict):

@@ -43,7 +43,8 @@ from teleopd.drivers.contracts.thermometer import ThermometerDriver
 from teleopd.drivers.resources import ZENOH_PREFIX, ZENOH_SESSION
 from teleopd.pipeline.control.arm_cycle import ArcRecorded, ArmCycle, CyclePolicy, Request
 from teleopd.pipeline.control.arm_law import ArmLaw
-from teleopd.pipeline.control.feedback import SpringMapper
+from teleopd.pipeline.control.contact_guard import ContactGuard
+from teleopd.pipeline.control.feedback import Haptic, SpringMapper
 from teleopd.pipeline.control.mapping import frames_of
 from teleopd.pipeline.control.teleop_state import State
 from teleopd.pipeline.ft.model import FtCalibration
@@ -86,6 +87,7 @@ class Channels:
     state: Cell[State] = field(default_factory=lambda: Cell("state"))
     calibration: Cell[FtCalibration] = field(default_factory=lambda: Cell("calibration"))
     has_calibration: Cell[bool] = field(default_factory=lambda: Cell("has_calibration"))
+    haptic: Cell[Haptic] = field(default_factory=lambda: Cell("haptic"))
     requests: Bounded[Request] = field(
         default_factory=lambda: Bounded("admin_requests", 16, DropPolicy.DROP_NEWEST))
     internal: Bounded[Request] = field(   # faults and I/O results: the newest are kept
@@ -106,6 +108,7 @@ class Rig:
     tasks: list[tuple[str, TaskBody]]
     notifier: SystemdNotifier
     cycle: ArmCycle | None = None
+    springs: SpringMapper | None = None
     status: StatusView | None = None
     sim: SimRig | SimProcess | None = None       # the simulated rig (in-process or its own)
     operator: SimulatedOperator | OperatorProcess | None = None   # its scripted operator
@@ -247,7 +250,7 @@ async def _stages(b: _Builder) -> AsyncIterator[None]:
     kin = PowerballKinematics(root.kinematics)
     frames = frames_of(root.mapping.cartesian)
     law = ArmLaw.build(kin, root.mapping, root.control_at_rate(), arm.joint_limits(),
-                       root.rates.arm_hz, frames)
+                       root.rates.arm_hz, frames, ContactGuard(root.safety.contact, frames))
     cycle = ArmCycle(law, CyclePolicy(root.safety.on_ft_loss, root.safety.ft_loss_s),
                      root.calibration if ft is not None else None)
     rig.cycle = cycle
@@ -271,7 +274,7 @@ async def _stages(b: _Builder) -> AsyncIterator[None]:
         ft=ft, limits=limits, requests=ch.requests, internal=ch.internal, master=ch.master,
         joints=ch.joints, commands=ch.commands, wrench=ch.wrench, ft_raw=ch.ft_raw,
         temperature=ch.temperature, has_calibration=ch.has_calibration, arcs=ch.arcs,
-        state=ch.state)
+        state=ch.state, haptic=ch.haptic)
     rig.tasks.append(("arm_control", lambda: arm_control.run(arm_ports)))
     th = rig.thermometer
     if th is not None:
@@ -297,19 +300,20 @@ async def _stages(b: _Builder) -> AsyncIterator[None]:
             temperature=ch.temperature, commands=ch.commands, calibration=ch.calibration,
             wrench=ch.wrench, ft_raw=ch.ft_raw, has_calibration=ch.has_calibration)
         rig.tasks.append(("ft", lambda: ft_acquisition.run(ft_ports)))
-        fb_ports = feedback.FeedbackPorts(
-            springs=SpringMapper(root.feedback, frames), master_link=master,
-            wrench_max_age_s=root.safety.wrench_max_age_s,
-            max_interval_s=1.0 / root.rates.feedback_hz, wrench=ch.wrench, master=ch.master,
-            state=ch.state, feedback=ch.feedback)
-        rig.tasks.append(("feedback", lambda: feedback.run(fb_ports)))
+    # springs with or without a sensor: the hold spring, the walls and the joint-3 lock need none
+    rig.springs = SpringMapper(root.feedback, frames)
+    fb_ports = feedback.FeedbackPorts(
+        springs=rig.springs, master_link=master, wrench_max_age_s=root.safety.wrench_max_age_s,
+        max_interval_s=1.0 / root.rates.feedback_hz, wrench=ch.wrench, master=ch.master,
+        state=ch.state, haptic=ch.haptic, feedback=ch.feedback)
+    rig.tasks.append(("feedback", lambda: feedback.run(fb_ports)))
     st_ports = startup.StartupPorts(auto_enable=root.safety.auto_enable, calibrate=calibrate,
                                     joints=ch.joints, requests=ch.requests, ft_raw=ch.ft_raw)
     rig.tasks.append(("startup", lambda: startup.run(st_ports)))
     rig.status = StatusView(
         rig=root.rig, cycle=cycle, tickers=rig.tickers, drivers=rig.drivers,
         driver_names={k: s.driver for k, s in root.drivers().items()}, wrench=ch.wrench,
-        temperature=ch.temperature, feedback=ch.feedback)
+        temperature=ch.temperature, feedback=ch.feedback, springs=rig.springs)
     yield
 
 
@@ -335,7 +339,7 @@ async def _services(b: _Builder) -> AsyncIterator[None]:
     admin = AdminService(session, root.zenoh.prefix, asyncio.get_running_loop())
     stream = StreamPublisher(session, root.zenoh.prefix, "status", max_rate_hz=2)
     register_admin(admin, status=view.status, cycle=cycle, requests=ch.requests,
-                   calibration=calibration)
+                   calibration=calibration, springs=rig.springs)
     st_ports = status.StatusPorts(
         ticker=Ticker("status", 4.0, backend=root.rates.ticker_backend, spin_s=0.0,
                       phase_s=root.rates.phases_s()["status"]),
@@ -372,7 +376,8 @@ async def _operator(b: _Builder) -> AsyncIterator[None]:
         assert b.run_dir is not None   # made by _simulators
         proc = b.rig.operator = await OperatorProcess.start(
             client, b.run_dir, op.realtime, prefix=zcfg.prefix, script=op.script,
-            rate_hz=op.rate_hz, start_delay_s=op.start_delay_s)
+            rate_hz=op.rate_hz, start_delay_s=op.start_delay_s, hand=op.hand,
+            press_depth_m=op.press_depth_m, wall_walk_m=op.wall_walk_m)
         log.info("operator_process_started", pid=proc.pid, script=op.script)
         try:
             yield
@@ -381,7 +386,8 @@ async def _operator(b: _Builder) -> AsyncIterator[None]:
         return
     operator = b.rig.operator = SimulatedOperator(
         client, zcfg.prefix, script=op.script, rate_hz=op.rate_hz,
-        start_delay_s=op.start_delay_s)
+        start_delay_s=op.start_delay_s, hand=op.hand, press_depth_m=op.press_depth_m,
+        wall_walk_m=op.wall_walk_m)
     operator.start()
     try:
         yield

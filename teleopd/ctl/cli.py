@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--abort", action="store_true", help="abort a running arc")
     g.add_argument("--status", action="store_true", help="phase and progress")
     cal.add_argument("--no-wait", action="store_true", help="start and return at once")
+    fb = sub.add_parser("feedback", help="force-feedback profile: list them, or --profile NAME")
+    fb.add_argument("--profile", help="select the operator's stiffness profile (thesis Tables "
+                                      "4.1/4.2: average, participant-1..7, or a site profile)")
     call = sub.add_parser("call", help="any admin request: call NAME [key=value ...]")
     call.add_argument("name")
     call.add_argument("args", nargs="*", metavar="key=value")
@@ -89,7 +92,9 @@ def main(argv: Sequence[str] | None = None, *, setup_logging: bool = True) -> in
         return EXIT_USAGE
     name = args.name if args.command == "call" else args.command
     try:
-        req = _parse_kv(args.args) if args.command == "call" else {}
+        req = (_parse_kv(args.args) if args.command == "call"
+               else {"profile": args.profile} if args.command == "feedback" and args.profile
+               else {})
     except ValueError as exc:
         print(f"teleopctl: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -148,6 +153,10 @@ def _run(client: AdminClient, name: str, req: dict[str, str], args: argparse.Nam
         print(render_command(name, reply), file=out)
     elif name == "drivers":
         print(render_drivers(reply.get("drivers", reply)), file=out)
+    elif name == "feedback" and reply.get("ok"):
+        names = reply.get("profiles") or []
+        print(f"profile: {reply.get('profile')}   (force cap {_num(reply.get('force_cap_n'))} N)\n"
+              f"available: {', '.join(str(n) for n in names)}", file=out)
     else:
         print(json.dumps(reply, indent=2), file=out)
     if reply.get("ok") is False:
@@ -258,6 +267,13 @@ def render_status(st: Mapping[str, Any]) -> str:
         for k, v in sorted(control.items()):
             shown = ", ".join(_num(x, ".4g") for x in v) if isinstance(v, list) else _num(v, ".4g")
             lines.append(f"  {k.ljust(width)}  {shown}")
+    fb = _map(st.get("feedback"))
+    if fb:
+        lines += ["", "FEEDBACK",
+                  f"  mode {fb.get('mode', '-')}"
+                  + (f" ({fb['notice']})" if fb.get("notice") else "")
+                  + f"  felt {_num(fb.get('felt_n'))} N  contact {_num(fb.get('contact_n'))} N"
+                  + f"  profile {fb.get('profile', '-')}  sent {_num(fb.get('sent'))}"]
     faults = st.get("faults")
     faults = faults if isinstance(faults, list) else []
     lines += ["", "FAULTS", *([f"  {f}" for f in faults] or ["  none"])]

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from teleopd import __version__
+from teleopd.pipeline.control.feedback import SpringMapper
 from teleopd.core.messages import Feedback, Temperature, Wrench
 from teleopd.drivers.base import Driver
 from teleopd.pipeline.control.arm_cycle import ArmCycle
@@ -37,6 +38,7 @@ class StatusView:
     wrench: Latest[Wrench]
     temperature: Latest[Temperature]
     feedback: Latest[Feedback]
+    springs: SpringMapper | None = None
     started_at: float = field(default_factory=time.monotonic)
 
     def control_figures(self) -> dict[str, Any]:
@@ -75,8 +77,22 @@ class StatusView:
     def _feedback(self) -> dict[str, Any]:
         """The springs last sent to the master (sent on every new wrench, see tasks/feedback)."""
         fb = self.feedback.peek()
-        return {"sent": self.feedback.published, "mode": fb.mode if fb is not None else None,
-                "stiffness": list(fb.stiffness) if fb is not None else None}
+        if fb is None:
+            return {"sent": 0, "mode": None, "stiffness": None}
+        out: dict[str, Any] = {
+            "sent": self.feedback.published, "mode": fb.mode, "notice": fb.notice,
+            "stiffness": [round(k, 2) for k in fb.stiffness],
+            "felt_n": round(math.sqrt(sum((k * o) ** 2 for k, o in
+                                          zip(fb.stiffness[:3], fb.offset[:3], strict=True))), 2),
+            "contact_n": round(fb.contact_n, 2)}
+        if self.springs is not None:
+            out["profile"] = self.springs.profile
+        if fb.hold_position is not None:
+            out["hold_position"] = [round(v, 4) for v in fb.hold_position]
+        walls = [j + 1 for j, k in enumerate(fb.joint_stiffness) if k > 0 and j != 2]
+        if walls:
+            out["joint_walls"] = walls
+        return out
 
     def summary(self) -> dict[str, Any]:
         """The figures of the periodic status line."""
@@ -96,7 +112,7 @@ class StatusView:
             out["temp_c"] = round(temp.celsius, 2)
         fb = self.feedback.peek()
         if fb is not None:
-            out["feedback"] = fb.mode
+            out["feedback"] = fb.mode + (f"/{fb.notice}" if fb.notice else "")
         faults = self.faults()
         if faults:
             out["faults"] = faults

@@ -18,6 +18,7 @@ from teleopd.core.messages import JointCommand, JointState, MasterState, Tempera
 from teleopd.drivers.contracts.arm import ArmDriver
 from teleopd.drivers.contracts.ft import ForceTorqueDriver
 from teleopd.drivers.contracts.master import MasterLink
+from teleopd.pipeline.control.feedback import Haptic
 from teleopd.pipeline.control.arm_cycle import ArcRecorded, ArmCycle, CycleInputs, Fact, Request
 from teleopd.pipeline.control.teleop_state import State
 from teleopd.runtime.channels import Bounded, Cell, Latest
@@ -58,6 +59,7 @@ class ArmControlPorts:
     has_calibration: Cell[bool]       # the F/T chain holds a calibration (ft task)
     arcs: Bounded[ArcRecorded]          # finished routines for the calibration service
     state: Cell[State]                # written here on every change of the cycle's state
+    haptic: Cell[Haptic]              # written here: what the contact guard wants felt
 
 
 def _resolve(token: object, body: dict[str, object]) -> None:
@@ -88,6 +90,7 @@ async def run(p: ArmControlPorts) -> None:
             raw = p.ft_raw.peek()
             temp = p.temperature.latest(lim.temperature_max_age_s)
             cal = p.has_calibration.peek()
+            wr = p.wrench.latest(lim.wrench_max_age_s)
             inp = CycleInputs(
                 t_ns=tick.deadline_ns,
                 master=m.value if m is not None else None,
@@ -102,6 +105,7 @@ async def run(p: ArmControlPorts) -> None:
                 temperature_c=(temp.value.celsius if temp is not None and temp.value.valid
                                else None),
                 has_calibration=bool(cal),
+                contact_force=wr.value.force if wr is not None else None,
             )
             # no allocation on the usual tick: both queues are empty nearly always
             reqs = (p.internal.drain() + p.requests.drain()
@@ -110,8 +114,12 @@ async def run(p: ArmControlPorts) -> None:
             sent = p.arm.write_command(out.command)
             p.cycle.sent(sent)
             p.commands.publish(sent)
+            if out.haptic is not p.haptic.peek():
+                p.haptic.publish(out.haptic)
             if p.cycle.state is not p.state.peek():
                 p.state.publish(p.cycle.state)
+                # one master at a time: no other source can take over while teleoperating
+                p.master_link.set_engaged(p.cycle.state is State.TELEOP)
             for r in out.replies:
                 _resolve(r.token, r.body)
             if out.facts:

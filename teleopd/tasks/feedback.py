@@ -4,7 +4,11 @@ Force feedback: each new base-frame contact wrench -> virtual springs -> master,
 Event-driven rather than on its own deadline (which added up to a whole period of latency): the
 task wakes when the F/T task publishes a wrench and sends the springs in the same loop pass.
 Without a new wrench it still sends every ``max_interval_s`` so the master always hears from
-the daemon; a stale wrench sends zero stiffness ("off"), never the last value.
+the daemon; a stale wrench renders no contact spring (notice "no_force"), never the last value.
+
+The master sample is read from the link itself, not from the arm task's copy: a deadman release
+becomes a "hold" at the next wrench (≤ one F/T period, 2 ms), without waiting for the next arm
+tick to change the state.
 """
 
 from __future__ import annotations
@@ -15,7 +19,8 @@ from dataclasses import dataclass
 
 from teleopd.core.messages import Feedback, MasterState, Wrench
 from teleopd.drivers.contracts.master import MasterLink
-from teleopd.pipeline.control.feedback import SpringMapper
+from teleopd.pipeline.control.feedback import NO_HAPTIC as NO_H
+from teleopd.pipeline.control.feedback import Haptic, SpringMapper
 from teleopd.pipeline.control.teleop_state import State
 from teleopd.runtime.channels import Cell, Latest
 
@@ -29,6 +34,7 @@ class FeedbackPorts:
     wrench: Latest[Wrench]
     master: Latest[MasterState]
     state: Cell[State]                   # the cycle's state (arm-control task)
+    haptic: Cell[Haptic]                 # the contact guard's wish (arm-control task)
     feedback: Latest[Feedback]           # written here
 
 
@@ -45,7 +51,8 @@ async def run(p: FeedbackPorts) -> None:
                 pass
         w = p.wrench.latest(p.wrench_max_age_s)
         last = p.wrench.peek()
-        fb = p.springs(time.monotonic_ns(), w.value if w is not None else None, p.master.peek(),
-                       engaged=p.state.peek() is State.TELEOP)
+        m = p.master_link.read() or p.master.peek()
+        fb = p.springs(time.monotonic_ns(), w.value if w is not None else None, m,
+                       engaged=p.state.peek() is State.TELEOP, haptic=p.haptic.peek() or NO_H)
         p.master_link.send_feedback(fb)
         p.feedback.publish(fb)

@@ -26,6 +26,14 @@ class MasterLink(Driver):
         """Presence of the master (liveliness/heartbeat); the deadline check is the caller's."""
         return True
 
+    def set_engaged(self, engaged: bool) -> None:
+        """
+        The rig entered (True) or left (False) teleoperation; called by the arm-control task.
+
+        A link that binds to one master identity keeps that binding while engaged, so no other
+        source can take over a moving arm.  Default: ignored (a link with a single source).
+        """
+
     @abstractmethod
     def _read(self) -> MasterState | None: ...
 

@@ -23,8 +23,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from teleopd.core.messages import CommandMode, JointCommand, JointState, MasterState, Vec6
+from teleopd.core.messages import CommandMode, JointCommand, JointState, MasterState, Vec3, Vec6
 from teleopd.pipeline.control.arm_law import ArmLaw
+from teleopd.pipeline.control.feedback import NO_HAPTIC, Haptic
 from teleopd.pipeline.control.teleop_state import Inputs, State, TeleopStateMachine
 from teleopd.pipeline.ft.arc import ArcConfig, ArcRoutine, BiasHold, Phase
 
@@ -98,6 +99,7 @@ class CycleInputs:
             with ``ft_raw_fresh``; None when there is none.
         temperature_c: a valid sensor temperature, or None.
         has_calibration: the F/T chain holds a calibration (a re-bias needs one).
+        contact_force: the fresh compensated contact force (BASE, N) for the contact guard.
     """
 
     t_ns: int
@@ -111,6 +113,7 @@ class CycleInputs:
     ft_raw_fresh: bool = False
     temperature_c: float | None = None
     has_calibration: bool = False
+    contact_force: Vec3 | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +123,7 @@ class CycleOutput:
     facts: tuple[Fact, ...] = ()
     reset_drives: object | None = None   # reply token: the task resets the drives, then answers
     arc_recorded: ArcRecorded | None = None
+    haptic: Haptic = NO_HAPTIC           # what the contact guard wants the operator to feel
 
 
 @dataclass(frozen=True, slots=True)
@@ -226,7 +230,11 @@ class ArmCycle:
                                   "press the deadman to continue without it")
                 decision = self.sm.update_moving_allowed()
         law_step = self.law.step(inp.t_ns, inp.master, inp.master_age_s, js,
-                                 decision.moving_allowed)
+                                 decision.moving_allowed, inp.contact_force)
+        if law_step.event is not None:
+            facts.append(Fact("warning" if law_step.event == "collision_retreat" else "info",
+                              law_step.event, dict(self.law.guard.last_retreat or {})
+                              if self.law.guard is not None else {}))
         if law_step.disengage is not None:
             facts.append(Fact("warning", "disengaged", {"reason": law_step.disengage}))
             self.sm.disengage(law_step.disengage)
@@ -240,7 +248,8 @@ class ArmCycle:
             facts.append(Fact("warning" if self.sm.state in (State.FAULT, State.HOLD) else "info",
                               "state", {"from": prev.value, "to": self.sm.state.value,
                                         "reason": self.sm.reason}))
-        return CycleOutput(command, tuple(replies), tuple(facts), reset_token, arc)
+        return CycleOutput(command, tuple(replies), tuple(facts), reset_token, arc,
+                           law_step.haptic)
 
     def sent(self, cmd: JointCommand) -> None:
         """What the driver actually sent (the controller restarts from it)."""

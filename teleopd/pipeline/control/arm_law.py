@@ -13,8 +13,13 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
+import numpy as np
+from numpy.typing import NDArray
+
 from teleopd.core.frames import MasterSlaveFrames
-from teleopd.core.messages import JointCommand, JointState, MasterState, Vec6
+from teleopd.core.messages import JointCommand, JointState, MasterState, Vec3, Vec6
+from teleopd.pipeline.control.contact_guard import ContactGuard
+from teleopd.pipeline.control.feedback import NO_HAPTIC, Haptic
 from teleopd.pipeline.control.joint_control import ControlConfig, ControlStep, JointController
 from teleopd.pipeline.control.mapping import MappingConfig, MasterSample, Telemapper
 from teleopd.pipeline.ft.arc import ArcRoutine, BiasHold
@@ -26,10 +31,15 @@ DriveLimits = tuple[Vec6, Vec6, Vec6, Vec6]
 
 
 class LawStep(NamedTuple):
-    """One tick of the law: the command, and why the rig must leave TELEOP (or None)."""
+    """
+    One tick of the law: the command, why the rig must leave TELEOP (or None), what the
+    contact guard wants the operator to feel, and a guard event worth a log line (or None).
+    """
 
     command: JointCommand
     disengage: str | None
+    haptic: Haptic = NO_HAPTIC
+    event: str | None = None
 
 
 def master_sample(m: MasterState) -> MasterSample:
@@ -38,10 +48,11 @@ def master_sample(m: MasterState) -> MasterSample:
 
 class ArmLaw:
     def __init__(self, kin: PowerballKinematics, mapper: Telemapper,
-                 controller: JointController) -> None:
+                 controller: JointController, guard: ContactGuard | None = None) -> None:
         self.kin = kin
         self.mapper = mapper
         self.controller = controller
+        self.guard = guard
         self.routine: ArcRoutine | BiasHold | None = None
         self._seed: tuple[float, ...] | None = None
         self._last: ControlStep | None = None
@@ -54,7 +65,8 @@ class ArmLaw:
     @classmethod
     def build(cls, kin: PowerballKinematics, mapping: MappingConfig, control: ControlConfig,
               drive_limits: DriveLimits | None, rate_hz: float,
-              frames: MasterSlaveFrames | None = None) -> ArmLaw:
+              frames: MasterSlaveFrames | None = None,
+              guard: ContactGuard | None = None) -> ArmLaw:
         """
         The law for this rig: joint limits are the tighter of the kinematics config and what the
         drives report; the controller runs at ``rate_hz`` (the arm task's one rate source).
@@ -75,7 +87,8 @@ class ArmLaw:
                 ccfg.max_acceleration, drive_limits[3], strict=True))
         if update:
             ccfg = ccfg.model_copy(update=update)
-        return cls(kin, Telemapper(mapping, q_min, q_max, frames), JointController(ccfg, q_min, q_max))
+        return cls(kin, Telemapper(mapping, q_min, q_max, frames),
+                   JointController(ccfg, q_min, q_max), guard)
 
     # -- clutch ----------------------------------------------------------------------------------
     def engage(self, master: MasterState, state: JointState) -> bool:
@@ -94,7 +107,8 @@ class ArmLaw:
 
     # -- per tick --------------------------------------------------------------------------------
     def step(self, t_ns: int, master: MasterState | None, master_age_s: float,
-             state: JointState | None, moving_allowed: bool) -> LawStep:
+             state: JointState | None, moving_allowed: bool,
+             force: Vec3 | None = None) -> LawStep:
         """
         Args:
             t_ns: tick time (monotonic ns).
@@ -102,10 +116,13 @@ class ArmLaw:
             master_age_s: its age (s), for the controller's staleness handling.
             state: the fresh joint state, or None.
             moving_allowed: the state machine's word for this tick.
+            force: the fresh compensated contact force (BASE, N), or None.
         """
         target: tuple[float, ...] | None = None
         age = 0.0
         disengage: str | None = None
+        haptic = NO_HAPTIC
+        event: str | None = None
         if self.routine is not None and self.routine.active:
             if moving_allowed and state is not None:
                 target = self.routine.target(t_ns * 1e-9, state.position)
@@ -117,7 +134,10 @@ class ArmLaw:
             if st is not None and st.q is not None:
                 target = st.q
             elif st is not None and st.pose is not None:
-                r = self.kin.ik(st.pose, self._seed if self._seed is not None else state.position)
+                pose = st.pose
+                if self.guard is not None:
+                    pose, haptic, event = self._guard(t_ns, pose, state, force, master)
+                r = self.kin.ik(pose, self._seed if self._seed is not None else state.position)
                 self.ik_status[r.status.name] += 1
                 if r.status is IkStatus.BRANCH_CHANGE:
                     # A jump to another arm configuration is never taken while engaged: hold the
@@ -130,6 +150,8 @@ class ArmLaw:
                     target = r.q
                     self._seed = r.q
         if not moving_allowed:
+            if self.guard is not None:
+                self.guard.reset()
             if not self.controller.holding:
                 self.controller.hold("not_engaged")
             if self.mapper.engaged:
@@ -143,7 +165,36 @@ class ArmLaw:
             e = max(abs(x) for x in out.error)
             self._sq_err += e * e
             self._n_err += 1
-        return LawStep(out.command, disengage)
+        return LawStep(out.command, disengage, haptic, event)
+
+    def _guard(self, t_ns: int, pose: NDArray[np.float64], state: JointState,
+               force: Vec3 | None, master: MasterState) -> tuple[NDArray[np.float64], Haptic,
+                                                                 str | None]:
+        """The contact guard on the mapped target (forward kinematics only when it matters)."""
+        guard = self.guard
+        assert guard is not None
+        cfg = guard.cfg
+        busy = guard.retreating or bool(cfg.keep_out) or (
+            force is not None and force[0] ** 2 + force[1] ** 2 + force[2] ** 2
+            >= cfg.collision_n ** 2)
+        if not busy:
+            return pose, NO_HAPTIC, None
+        now = self.kin.fk(state.position)
+        tool = now[:3, 3]
+        was = guard.retreating
+        g = guard(t_ns * 1e-9, (float(pose[0, 3]), float(pose[1, 3]), float(pose[2, 3])),
+                  (float(tool[0]), float(tool[1]), float(tool[2])), state.velocity, force,
+                  master.position)
+        event = None
+        if g.rearm:   # the operator moved back: recapture the clutch where both stand now
+            self.mapper.engage(master_sample(master), now)
+            self._seed = state.position
+            event = "retreat_resumed"
+        elif guard.retreating and not was:
+            event = "collision_retreat"
+        out = pose.copy()
+        out[:3, 3] = g.position
+        return out, g.haptic, event
 
     def sent(self, cmd: JointCommand) -> None:
         self.controller.sent(cmd)
@@ -175,4 +226,7 @@ class ArmLaw:
                                   "progress": round(self.routine.progress, 3)}
         out["ik_status"] = {k: v for k, v in self.ik_status.items() if v}
         out["controller"] = dict(self.controller.counters)
+        if self.guard is not None:
+            out["contact_guard"] = {**self.guard.counters, "retreating": self.guard.retreating,
+                                    "last_retreat": self.guard.last_retreat}
         return out

@@ -16,6 +16,7 @@ from typing import Any
 
 from teleopd.drivers import registry
 from teleopd.pipeline.control.arm_cycle import ArmCycle, Request, RequestKind
+from teleopd.pipeline.control.feedback import SpringMapper
 from teleopd.runtime.channels import Bounded, ChannelFull
 from teleopd.services.admin.transport import AdminService
 from teleopd.services.calibration.procedure import CalibrationService
@@ -29,7 +30,8 @@ Handler = Callable[[dict[str, str]], Any]
 
 def register_admin(admin: AdminService, *, status: Callable[[], dict[str, Any]],
                    cycle: ArmCycle, requests: Bounded[Request],
-                   calibration: CalibrationService | None) -> None:
+                   calibration: CalibrationService | None,
+                   springs: SpringMapper | None = None) -> None:
     """Register every admin request on ``admin``."""
     admin.register("status", lambda params: status(),
                    description="state, task rates and deadlines, device health, control figures")
@@ -55,9 +57,32 @@ def register_admin(admin: AdminService, *, status: Callable[[], dict[str, Any]],
         result: dict[str, Any] = await calibrate_queued(params)
         return result
 
+    if springs is not None:
+        admin.register("feedback", lambda params: feedback_profile(springs, params),
+                       description="force-feedback profile: profile=NAME selects one; no "
+                                   "argument lists them")
     admin.register("calibrate", calibrate,
                    description="F/T calibration: action=start|abort|status|thermal-fit, "
                                "mode=full|thermal|rebias, where=pose|here")
+
+
+def feedback_profile(springs: SpringMapper, params: dict[str, str]) -> dict[str, Any]:
+    """
+    Select or list the operator's stiffness profile (thesis Tables 4.1/4.2).  Applied on the
+    loop between two feedback messages, so the next one uses it; springs change at most from
+    one profile's value to the other's, both within the comfortable range.
+    """
+    unknown = sorted(set(params) - {"profile"})
+    if unknown:
+        return {"ok": False, "error": f"unknown argument(s): {', '.join(unknown)}; use profile=NAME"}
+    name = params.get("profile")
+    if name is not None:
+        try:
+            springs.select(name)
+        except KeyError as exc:
+            return {"ok": False, "error": str(exc.args[0]), "profile": springs.profile}
+    return {"ok": True, "profile": springs.profile, "profiles": springs.profiles(),
+            "force_cap_n": round(springs.force_cap_n, 2)}
 
 
 def queued(requests: Bounded[Request], kind: RequestKind) -> Callable[[dict[str, str]], Any]:

@@ -1,0 +1,95 @@
+"""The slave's force limit, collision retreat and keep-out boxes (pipeline/control/contact_guard)."""
+
+from __future__ import annotations
+
+import pydantic
+import pytest
+
+from teleopd.pipeline.control.contact_guard import ContactGuard, GuardConfig, KeepOutBox
+
+TOOL = (0.4, 0.0, 0.3)
+STILL = (0.0,) * 6
+UP = (0.0, 0.0, 1.0)
+
+
+def push(n: float) -> tuple[float, float, float]:
+    """A surface below the tool pushing up on it with n newtons."""
+    return (0.0, 0.0, n)
+
+
+class TestForceLimit:
+    def test_below_the_limit_the_target_passes(self) -> None:
+        g = ContactGuard(GuardConfig())
+        step = g(0.0, (0.4, 0.0, 0.28), TOOL, (0.1,) * 6, push(50.0), (0.6, 0.0, 0.5))
+        assert step.position == (0.4, 0.0, 0.28) and step.haptic.notice == ""
+
+    def test_at_the_limit_never_further_into_the_contact(self) -> None:
+        """The part of (target - tool) into the force is removed; sideways motion stays."""
+        g = ContactGuard(GuardConfig())
+        step = g(0.0, (0.45, 0.01, 0.25), TOOL, (0.1,) * 6, push(90.0), (0.6, 0.0, 0.5))
+        assert step.position == pytest.approx((0.45, 0.01, 0.3))
+        assert step.haptic.notice == "force_limit"
+        # backing off is allowed
+        away = g(0.0, (0.4, 0.0, 0.32), TOOL, (0.1,) * 6, push(90.0), (0.6, 0.0, 0.5))
+        assert away.position == (0.4, 0.0, 0.32)
+
+
+class TestCollisionRetreat:
+    def test_stalled_into_the_force_retreats_then_resumes_when_the_master_backs_off(self) -> None:
+        cfg = GuardConfig(collision_n=60.0, stall_s=0.1, retreat_m=0.02, resume_m=0.01)
+        g = ContactGuard(cfg)
+        target = (0.4, 0.0, 0.25)
+        m0 = (0.6, 0.0, 0.4)
+        s = g(0.00, target, TOOL, STILL, push(65.0), m0)
+        assert s.haptic.notice != "retreat"
+        s = g(0.05, target, TOOL, STILL, push(65.0), m0)
+        assert s.haptic.notice != "retreat"
+        s = g(0.11, target, TOOL, STILL, push(65.0), m0)       # stalled for 0.11 s >= 0.1 s
+        assert s.haptic.notice == "retreat" and s.haptic.push_base == UP
+        assert s.position == pytest.approx((0.4, 0.0, 0.32))   # 20 mm back along the force
+        assert g.retreating and g.counters["retreats"] == 1
+        # the operator still pushes in: the slave keeps the retreat point
+        s = g(0.2, (0.4, 0.0, 0.2), TOOL, STILL, push(10.0), (0.6, 0.0, 0.395))
+        assert s.position == pytest.approx((0.4, 0.0, 0.32)) and not s.rearm
+        # moved back 11 mm up along the mapped force: re-arm (the clutch is recaptured)
+        s = g(0.3, (0.4, 0.0, 0.3), TOOL, STILL, None, (0.6, 0.0, 0.411))
+        assert s.rearm and not g.retreating and g.counters["resumed"] == 1
+
+    def test_moving_arm_is_not_a_collision(self) -> None:
+        g = ContactGuard(GuardConfig())
+        for k in range(50):
+            s = g(k * 0.01, (0.4, 0.0, 0.25), TOOL, (0.2,) * 6, push(70.0), (0.6, 0.0, 0.5))
+            assert s.haptic.notice != "retreat"
+
+    def test_not_pushing_into_it_is_not_a_collision(self) -> None:
+        """A large force while the target backs off (or holds) does not retreat."""
+        g = ContactGuard(GuardConfig())
+        for k in range(50):
+            s = g(k * 0.01, (0.4, 0.0, 0.301), TOOL, STILL, push(70.0), (0.6, 0.0, 0.5))
+            assert s.haptic.notice != "retreat"
+
+    def test_reset_forgets_a_retreat(self) -> None:
+        g = ContactGuard(GuardConfig(stall_s=0.01))
+        g(0.0, (0.4, 0.0, 0.25), TOOL, STILL, push(70.0), (0.6, 0.0, 0.5))
+        g(0.02, (0.4, 0.0, 0.25), TOOL, STILL, push(70.0), (0.6, 0.0, 0.5))
+        assert g.retreating
+        g.reset()
+        assert not g.retreating
+
+
+class TestKeepOut:
+    def test_target_in_a_box_goes_to_its_nearest_face(self) -> None:
+        box = KeepOutBox(min=(0.3, -0.1, 0.0), max=(0.5, 0.1, 0.2), name="pipe")
+        g = ContactGuard(GuardConfig(keep_out=(box,)))
+        s = g(0.0, (0.4, 0.0, 0.19), (0.4, 0.0, 0.25), STILL, None, (0.6, 0.0, 0.5))
+        assert s.position == pytest.approx((0.4, 0.0, 0.2))
+        assert s.haptic.notice == "wall" and s.haptic.push_base == UP
+        assert s.haptic.depth_m == pytest.approx(0.01)
+        outside = g(0.0, (0.4, 0.0, 0.25), (0.4, 0.0, 0.25), STILL, None, (0.6, 0.0, 0.5))
+        assert outside.haptic.notice == ""
+
+    def test_config_checked(self) -> None:
+        with pytest.raises(pydantic.ValidationError):
+            KeepOutBox(min=(0.0, 0.0, 0.0), max=(0.1, -0.1, 0.1))
+        with pytest.raises(pydantic.ValidationError, match="collision_n"):
+            GuardConfig(collision_n=90.0, force_limit_n=80.0)
