@@ -146,10 +146,10 @@ class TestDaemonEndToEnd:
         seen: list[float] = []
 
         def holding_deep(s: dict[str, Any]) -> bool:
-            # two readings > 30 N, not falling: the scripted press is in its hold phase (1.5 s),
+            # two readings > 15 N, not falling: the scripted press is in its hold phase (1.5 s),
             # not lifting, so the arm stops still pressing when disabled
             seen.append(float(s["control"].get("contact_force_n", 0.0)))
-            return len(seen) > 1 and seen[-2] > 30.0 and seen[-1] > 30.0 and seen[-1] >= seen[-2] - 0.5
+            return len(seen) > 1 and seen[-2] > 15.0 and seen[-1] > 15.0 and seen[-1] >= seen[-2] - 0.5
 
         daemon.wait_status(holding_deep, 30.0, "holding a press on the surface")
         assert daemon.call("disable")["state"] == "idle"   # the arm stops where it is: pressing

@@ -32,6 +32,7 @@ from teleopd.core.errors import ConfigError
 from teleopd.core.keys import Key
 from teleopd.runtime.gc_tuning import RealtimeConfig
 from teleopd.sim.devices.bus import CROSS_PROCESS
+from teleopd.sim.hand import HandParams
 from teleopd.sim.model import RigModel, RigModelConfig
 
 log = structlog.get_logger(__name__, component="sim")
@@ -68,16 +69,20 @@ class SimDeviceConfig(pydantic.BaseModel):
 
 
 class OperatorConfig(pydantic.BaseModel):
-    """The scripted operator (KUKA iiwa stand-in) publishing over zenoh."""
+    """The scripted operator (KUKA iiwa stand-in) publishing over zenoh, with a simulated hand
+    that feels the feedback springs (docs/sim-hand.md)."""
 
     model_config = pydantic.ConfigDict(extra="forbid")
 
     enabled: bool = True
-    script: str = "demo"          # named motion script (teleopd.sim.operator)
+    script: str = "demo"          # named scenario script (teleopd.sim.operator.SCRIPTS)
     rate_hz: float = pydantic.Field(200.0, gt=0, le=1000)
     start_delay_s: float = 1.0
     own_process: bool = False     # run it as a child process (teleopd.sim.operator.OperatorProcess)
     realtime: RealtimeConfig | None = None   # that child's process tuning (None = none)
+    hand: HandParams = HandParams()   # the hand model; enabled = false: the rigid script
+    press_depth_m: float = pydantic.Field(0.15, gt=0, le=0.5)   # the "press" scenario's depth
+    wall_walk_m: float = pydantic.Field(0.30, gt=0, le=0.6)     # the "wall" scenario's +x walk
 
 
 class SimConfig(pydantic.BaseModel):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -14,7 +15,14 @@ import pytest
 from teleopd.core.keys import Resources
 from teleopd.drivers.base import DriverContext, HealthLevel
 from teleopd.drivers.resources import ZENOH_PREFIX, ZENOH_SESSION
-from teleopd.drivers.zenoh_master.driver import FAULT_ABSENT, FAULT_STALE, ZenohMaster, ZenohMasterConfig
+from teleopd.drivers.zenoh_master.driver import (
+    FAULT_ABSENT,
+    FAULT_SECOND_PEER,
+    FAULT_STALE,
+    MAX_PEERS,
+    ZenohMaster,
+    ZenohMasterConfig,
+)
 from teleopd.core.errors import DriverError
 from teleopd.core.messages import Feedback
 from teleopd.sim.operator import DEMO_PERIOD_S, HOME, SimulatedOperator, demo, min_jerk
@@ -188,6 +196,264 @@ class TestPresence:
         assert FAULT_ABSENT in driver.health().faults
 
 
+FORGED = (0.1, 0.1, 0.1)   # a position the simulated operator never publishes
+OTHER_ID = 0xBEEF
+
+
+class Intruder:
+    """A second master on its own session: raw samples on ``<prefix>/master/state``."""
+
+    def __init__(self, cfg: ZenohConfig) -> None:
+        self.session = open_session(cfg)
+        self.pub = self.session.declare_publisher(f"{PREFIX}/master/state")
+        self.token: Any = None
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def put(self, seq: int, master_id: int, deadman: bool = True,
+            position: tuple[float, float, float] = FORGED) -> None:
+        self.pub.put(wire(seq, master_id=master_id, deadman=deadman, position=position))
+        self.sent += 1
+
+    def declare_token(self) -> None:
+        self.token = self.session.liveliness().declare_token(f"{PREFIX}/master/alive")
+
+    def stream(self, first_seq: int, master_id: int, period_s: float = 0.005,
+               **kw: Any) -> None:
+        """Publish first_seq, first_seq + 1, … in a thread until ``stop_stream``."""
+        def run() -> None:
+            seq = first_seq
+            while not self._stop.wait(period_s):
+                self.put(seq, master_id, **kw)
+                seq += 1
+        self._stop.clear()
+        self._thread = threading.Thread(target=run, daemon=True)
+        self._thread.start()
+
+    def stop_stream(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+
+    def close(self) -> None:
+        self.stop_stream()
+        for ent in (self.token, self.pub):
+            if ent is not None:
+                ent.undeclare()
+        close_session(self.session)
+
+
+@pytest.fixture
+def intruder(pair: tuple[ZenohConfig, ZenohConfig]) -> Iterator[Intruder]:
+    i = Intruder(pair[1])
+    time.sleep(0.1)   # let the publisher's route reach the driver
+    yield i
+    i.close()
+
+
+def accepted_seq(driver: ZenohMaster) -> int:
+    """The master ``seq`` the link last accepted (what any peer on the session can read)."""
+    m = driver.read()
+    assert m is not None
+    return m.master_seq
+
+
+def first_id(driver: ZenohMaster) -> int:
+    """The id the link bound to (whatever the simulated operator publishes: random or 0)."""
+    mid = driver.bound_id
+    assert mid is not None and mid != OTHER_ID
+    return mid
+
+
+def watch(driver: ZenohMaster, seconds: float) -> list[tuple[int, tuple[float, ...]]]:
+    """(master_id, position) of every distinct sample ``read()`` returned during ``seconds``."""
+    seen: list[tuple[int, tuple[float, ...]]] = []
+    last = None
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        m = driver.read()
+        if m is not None and m is not last:
+            seen.append((m.master_id, m.position))
+            last = m
+        time.sleep(0.001)
+    return seen
+
+
+class TestOneMaster:
+    """One master at a time: binding, take-over rules, two sources under one id (wire.md)."""
+
+    @pytest.mark.parametrize("offset", [1, 10**6])
+    def test_second_id_is_dropped_counted_and_named(
+            self, driver: ZenohMaster, operator: SimulatedOperator, intruder: Intruder,
+            offset: int) -> None:
+        """Another id riding the first master's seq (+1: would win ~all races; +10⁶: a clean
+        take-over) is never read, is counted, and is named by a WARN fault with both ids."""
+        first = first_id(driver)
+        intruder.stream(accepted_seq(driver) + offset, OTHER_ID)
+        seen = watch(driver, 0.5)
+        assert wait_for(lambda: driver.health().counters["second_peer"] >= 20)
+        def named() -> bool:
+            h = driver.health()
+            return ((HealthLevel.WARN, (FAULT_SECOND_PEER,)) == (h.level, h.faults)
+                    and f"ignoring master 0xbeef (bound to {first:#x})" in h.message)
+        assert wait_for(named)
+        intruder.stop_stream()
+        assert seen and all(mid == first and pos != FORGED for mid, pos in seen)
+        assert first == driver.bound_id and wait_for(driver.peer_alive)
+        c = driver.health().counters
+        assert 1 == c["second_peer_ids"] and 0 == c["rebound"]
+        assert wait_for(lambda: FAULT_SECOND_PEER not in driver.health().faults, 5.0)
+        assert driver.health().counters["second_peer"] == intruder.sent
+
+    def test_takeover_refused_while_engaged(self, driver: ZenohMaster,
+                                            operator: SimulatedOperator,
+                                            intruder: Intruder) -> None:
+        """Engaged: neither a fresh press nor the bound master leaving changes the binding."""
+        first = first_id(driver)
+        driver.set_engaged(True)
+        seq = accepted_seq(driver) + 1
+        for deadman in (False, False, False, True, True, True):
+            intruder.put(seq, OTHER_ID, deadman=deadman)
+            seq += 1
+            time.sleep(0.01)
+        assert wait_for(lambda: driver.health().counters["second_peer"] == 6)
+        operator.stop()
+        assert wait_for(lambda: not driver.peer_alive())
+        for deadman in (False, True, True):
+            intruder.put(seq, OTHER_ID, deadman=deadman)
+            seq += 1
+            time.sleep(0.01)
+        assert wait_for(lambda: driver.health().counters["second_peer"] == 9)
+        assert first == driver.bound_id and 0 == driver.health().counters["rebound"]
+        m = driver.read()
+        assert m is not None and first == m.master_id and FORGED != m.position
+
+    def test_takeover_needs_fresh_press(self, driver: ZenohMaster, operator: SimulatedOperator,
+                                        intruder: Intruder) -> None:
+        """Not engaged, first master alive: a held handle is not enough, a press is."""
+        first = first_id(driver)
+        driver.set_engaged(False)
+        seq = 5
+        for _ in range(5):   # handle held from its first sample: no press seen
+            intruder.put(seq, OTHER_ID, deadman=True)
+            seq += 1
+            time.sleep(0.01)
+        assert wait_for(lambda: driver.health().counters["second_peer"] == 5)
+        assert first == driver.bound_id
+        intruder.put(seq, OTHER_ID, deadman=False)
+        assert wait_for(lambda: driver.health().counters["second_peer"] == 6)
+        assert first == driver.bound_id
+        intruder.stream(seq + 1, OTHER_ID, deadman=True)   # the press
+        assert wait_for(lambda: driver.bound_id == OTHER_ID)
+        assert wait_for(lambda: (m := driver.read()) is not None and m.master_id == OTHER_ID
+                        and m.deadman and m.position == FORGED)
+        h = driver.health()
+        assert 1 == h.counters["rebound"]
+        # the first master, still publishing, is now the one dropped and named
+        assert wait_for(lambda: FAULT_SECOND_PEER in (h := driver.health()).faults
+                        and f"ignoring master {first:#x} (bound to 0xbeef)" in h.message)
+
+    @pytest.mark.parametrize("how", ["exits", "freezes", "drops_token"])
+    def test_takeover_when_first_gone(self, driver: ZenohMaster, operator: SimulatedOperator,
+                                      intruder: Intruder, how: str) -> None:
+        """Not engaged and the bound master gone (silent while another master holds a token:
+        zenoh merges tokens on one key; or no token while it still publishes): the next id
+        binds on its first sample, no press needed."""
+        driver.set_engaged(True)
+        driver.set_engaged(False)   # the rig left teleoperation
+        if how == "drops_token":
+            operator.drop_token()
+        else:
+            intruder.declare_token()
+            time.sleep(0.1)
+            operator.stop() if how == "exits" else operator.freeze(True)
+        assert wait_for(lambda: not driver.peer_alive(), 2.0)
+        intruder.stream(100, OTHER_ID, deadman=False)
+        assert wait_for(lambda: driver.bound_id == OTHER_ID)
+        assert wait_for(lambda: (m := driver.read()) is not None and m.master_id == OTHER_ID)
+        seen = watch(driver, 0.5)   # and it stays bound (a tokenless first master still publishes)
+        assert seen and all((OTHER_ID, FORGED) == s for s in seen)
+        assert OTHER_ID == driver.bound_id and 1 == driver.health().counters["rebound"]
+
+    def test_same_id_interleaving_is_an_error(self, driver: ZenohMaster,
+                                              operator: SimulatedOperator,
+                                              intruder: Intruder) -> None:
+        """A second source under the first master's id: ERROR, not alive, nothing read; it
+        clears after the other stops."""
+        first = first_id(driver)
+        intruder.stream(accepted_seq(driver) + 1, first)
+        try:
+            assert wait_for(lambda: (h := driver.health()).level is HealthLevel.ERROR
+                            and FAULT_SECOND_PEER in h.faults, 5.0)
+            assert wait_for(lambda: not driver.peer_alive() and driver.read() is None)
+            h = driver.health()
+            assert f"two sources publish as master {first:#x}" in h.message
+            assert h.counters["out_of_order"] >= 3 and 1 <= h.counters["two_sources"]
+        finally:
+            intruder.stop_stream()
+        assert wait_for(lambda: driver.peer_alive()
+                        and FAULT_SECOND_PEER not in driver.health().faults, 10.0)
+        m = driver.read()
+        assert m is not None and FORGED != m.position
+        assert (HealthLevel.OK, ()) == (driver.health().level, driver.health().faults)
+
+    def test_same_id_seq_jump_is_dropped(self, driver: ZenohMaster,
+                                         operator: SimulatedOperator,
+                                         intruder: Intruder) -> None:
+        """One sample at seq+10⁶ under the same id is dropped and counted, no fault; a stream
+        of them beside the real one is two sources."""
+        first = first_id(driver)
+        intruder.put(accepted_seq(driver) + 10**6, first)
+        seen = watch(driver, 0.3)
+        assert wait_for(lambda: driver.health().counters["seq_jump"] == 1)
+        assert all(pos != FORGED for _, pos in seen + watch(driver, 0.1))
+        h = driver.health()
+        assert (HealthLevel.OK, ()) == (h.level, h.faults)
+        intruder.stream(accepted_seq(driver) + 10**6, first)
+        try:
+            assert wait_for(lambda: not driver.peer_alive(), 5.0)
+            assert "two sources" in driver.health().message
+        finally:
+            intruder.stop_stream()
+        assert wait_for(driver.peer_alive, 10.0)
+        m = driver.read()
+        assert m is not None and m.master_seq < 10**6 and FORGED != m.position
+
+    def test_seq_jump_after_a_gap_needs_a_continued_stream(
+            self, driver: ZenohMaster, raw_pub: Callable[[bytes], None]) -> None:
+        """Even after the bound stream went silent, one jumped sample is not taken; a stream
+        that goes on for heartbeat_timeout_s is (a restart that kept its id)."""
+        raw_pub(wire(10))
+        assert wait_for(lambda: driver.read() is not None)
+        time.sleep(3 * HEARTBEAT_S)
+        raw_pub(wire(10**6, position=FORGED))
+        assert wait_for(lambda: driver.health().counters["seq_jump"] == 1)
+        m = driver.read()
+        assert m is not None and 10 == m.master_seq
+        seq = 10**6 + 1
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and accepted_seq(driver) < 10**6:
+            raw_pub(wire(seq, position=FORGED))
+            seq += 1
+            time.sleep(0.01)
+        m = driver.read()
+        assert m is not None and m.master_seq > 10**6 and FORGED == m.position
+        assert driver.health().counters["seq_jump"] >= 2   # the stream had to prove itself
+
+    def test_other_ids_are_capped(self, driver: ZenohMaster, operator: SimulatedOperator,
+                                  intruder: Intruder) -> None:
+        """Ids that are not bound are remembered for the fresh press, at most MAX_PEERS."""
+        first = first_id(driver)
+        n = MAX_PEERS + 4
+        for i in range(n):
+            intruder.put(1, 0x100 + i, deadman=True)
+        assert wait_for(lambda: driver.health().counters["second_peer"] == n)
+        assert n == driver.health().counters["second_peer_ids"]
+        assert MAX_PEERS == len(driver._peers) and first == driver.bound_id
+
+
 class TestFeedback:
     def test_feedback_reaches_operator(self, driver: ZenohMaster,
                                        operator: SimulatedOperator) -> None:
@@ -271,7 +537,8 @@ class TestSession:
 
     def test_config_rejects_bad_values(self) -> None:
         """Unknown keys, bad endpoints, wildcard prefixes are config errors."""
-        for bad in ({"heartbeat_timeout_s": 0}, {"prefix": "a/*"}, {"colour": "red"},
+        for bad in ({"heartbeat_timeout_s": 0}, {"max_seq_jump": 0}, {"prefix": "a/*"},
+                    {"colour": "red"},
                     {"zenoh": {"listen": ["tcp/127.0.0.1"]}}):
             with pytest.raises(ValueError):
                 ZenohMasterConfig.model_validate(bad)
