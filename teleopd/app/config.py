@@ -142,8 +142,14 @@ class DaemonConfig(_Strict):
         return data
 
     def control_at_rate(self) -> ControlConfig:
-        """The controller's configuration at the arm task's rate (``rates.arm_hz``)."""
-        return self.control.model_copy(update={"rate_hz": self.rates.arm_hz})
+        """
+        The controller's configuration at the arm task's rate (``rates.arm_hz``), its target
+        age limit no shorter than ``safety.master_max_age_s``: a master sample the cycle still
+        accepts as fresh must not latch the controller into a silent hold.
+        """
+        age = max(self.control.max_target_age_s, self.safety.master_max_age_s)
+        return self.control.model_copy(update={"rate_hz": self.rates.arm_hz,
+                                               "max_target_age_s": age})
 
     def drivers(self) -> dict[str, DriverSection]:
         """The configured devices, in set-up order (the arm last: it moves)."""

@@ -428,11 +428,21 @@ class SimulatedOperator:
         log.info("operator_stopped", published=self.published, missed=self.missed,
                  feedback=self.feedback_count)
 
-    def set_scenario(self, name: str) -> None:
-        """Switch to scenario ``name`` (``SCRIPTS``), its clock from 0, blended in (≥ 1 s)."""
+    def set_scenario(self, name: str, press_depth_m: float | None = None,
+                     wall_walk_m: float | None = None) -> None:
+        """
+        Switch to scenario ``name`` (``SCRIPTS``), its clock from 0, blended in (≥ 1 s);
+        ``press_depth_m``/``wall_walk_m`` change those scenarios' distances from now on.
+        """
         check_script(name, self.rate_hz)
+        old = self._intent.params
+        params = ScenarioParams(old.press_depth_m if press_depth_m is None else float(press_depth_m),
+                                old.wall_walk_m if wall_walk_m is None else float(wall_walk_m))
+        if not (0 < params.press_depth_m <= 0.5 and 0 < params.wall_walk_m <= 0.6):
+            raise ValueError("press_depth_m must be in (0, 0.5] m, wall_walk_m in (0, 0.6] m")
         with self._ctl:
             self._intent.switch(SCRIPTS[name])
+            self._intent.params = params
             self.scenario = name
         log.info("operator_scenario", scenario=name)
 
@@ -486,6 +496,8 @@ class SimulatedOperator:
                 "last_mode": last.mode if last is not None else None,
                 "last_notice": last.notice if last is not None else None,
                 "last_contact_n": last.contact_n if last is not None else None,
+                "last_hold_position": (list(last.hold_position) if last is not None
+                                       and last.hold_position is not None else None),
                 **self.measurements.summary()}
 
     # -- thread --------------------------------------------------------------------------
@@ -679,9 +691,10 @@ class OperatorProcess(ChildHandle):
         """Undeclare the liveliness token only (the master 'leaves' but keeps publishing)."""
         self.operator.drop_token()
 
-    def set_scenario(self, name: str) -> None:
-        """Switch the child's scenario (``SCRIPTS``); its clock restarts."""
-        self.operator.set_scenario(name)
+    def set_scenario(self, name: str, press_depth_m: float | None = None,
+                     wall_walk_m: float | None = None) -> None:
+        """Switch the child's scenario (``SCRIPTS``, distances as ``SimulatedOperator``'s)."""
+        self.operator.set_scenario(name, press_depth_m, wall_walk_m)
 
     def pause(self, paused: bool) -> None:
         """Pause (intention still, handle let go) or resume the child's scenario."""

@@ -38,7 +38,6 @@ def test_push_stall_retreat_and_resume() -> None:
         return (0.0, 0.0, max(0.0, SURFACE_K * (surface_z - z)))
 
     events: list[str] = []
-    notices: set[str] = set()
     peak = 0.0
     # the operator presses 60 mm down over 1.5 s and keeps pushing
     for k in range(600):
@@ -47,12 +46,10 @@ def test_push_stall_retreat_and_resume() -> None:
         peak = max(peak, f[2])
         out = rig.tick(contact_force=f)
         events += [x.event for x in out.facts]
-        notices.add(out.haptic.notice)
         if "collision_retreat" in events:
             break
     assert "collision_retreat" in events, (events, peak)
-    assert "force_limit" in notices
-    assert peak < 110.0, peak            # braked within the joints' limits above 80 N
+    assert peak < 90.0, peak             # crept in from 20 N, slower towards the 80 N limit
     # the slave backs off ~20 mm against the force while the operator still pushes
     for _ in range(250):
         out = rig.tick(contact_force=force())

@@ -180,7 +180,7 @@ class TestJointSprings:
     def test_elbow_wall_pushes_back_to_the_wall(self) -> None:
         q = (0.0, 0.55, 0.0, -1.95, 0.0, 1.24, 0.0)       # joint 4 past the -1.85 rad wall
         fb = SpringMapper(FeedbackConfig())(0, None, master(joints=q), True)
-        assert fb.joint_stiffness[3] == 100.0 and fb.joint_setpoint[3] == -1.85
+        assert fb.joint_stiffness[3] == 1000.0 and fb.joint_setpoint[3] == -1.85
         assert fb.notice == "wall"
         inside = SpringMapper(FeedbackConfig())(0, None, master(), True)
         assert inside.joint_stiffness[3] == 0.0 and inside.notice == "no_force"

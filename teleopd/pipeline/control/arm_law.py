@@ -157,6 +157,12 @@ class ArmLaw:
             if self.mapper.engaged:
                 self.mapper.disengage()
         out = self.controller.step(t_ns, target, age, state)
+        if (out.holding and moving_allowed and disengage is None and self.routine is None
+                and self.mapper.engaged):
+            # the controller latched a hold (stale or missing target, bad state): say so and
+            # leave TELEOP, rather than a rig that reports teleop with a slave standing still
+            disengage = (f"controller holding ({out.hold_reason}): release and press the "
+                         "deadman to continue")
         self._last = out
         if state is not None:
             self._last_q = state.position
@@ -174,17 +180,16 @@ class ArmLaw:
         guard = self.guard
         assert guard is not None
         cfg = guard.cfg
-        busy = guard.retreating or bool(cfg.keep_out) or (
+        busy = guard.active or bool(cfg.keep_out) or (
             force is not None and force[0] ** 2 + force[1] ** 2 + force[2] ** 2
-            >= cfg.collision_n ** 2)
+            >= (0.9 * cfg.contact_speed_n) ** 2)
         if not busy:
             return pose, NO_HAPTIC, None
         now = self.kin.fk(state.position)
         tool = now[:3, 3]
         was = guard.retreating
         g = guard(t_ns * 1e-9, (float(pose[0, 3]), float(pose[1, 3]), float(pose[2, 3])),
-                  (float(tool[0]), float(tool[1]), float(tool[2])), state.velocity, force,
-                  master.position)
+                  (float(tool[0]), float(tool[1]), float(tool[2])), force, master.position)
         event = None
         if g.rearm:   # the operator moved back: recapture the clutch where both stand now
             self.mapper.engage(master_sample(master), now)

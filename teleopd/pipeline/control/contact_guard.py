@@ -5,11 +5,19 @@ applied to the Cartesian target between the telemapping and the IK.
 - **Force limit.** Once the contact force |F| reaches ``force_limit_n`` the target never goes
   further into the contact than the tool was at that moment: a plane through that point, normal
   F̂, bounds the target (the component beyond it along −F̂ is removed) until |F| falls below 90 %
-  of the limit.  The plane is fixed, not the moving tool, so the controller's feed-forward of a
+  of the limit; while |F| stays above the limit (the measured force lags the real one by the
+  filter's phase, an obstacle may move) the plane backs off at ``contact_speed_m_s``.  The plane is fixed, not the moving tool, so the controller's feed-forward of a
   target that moves with the arm cannot keep it going; it brakes within the joints' limits.
-- **Collision retreat.** |F| at or above ``collision_n`` while the arm has stalled (every joint
-  slower than ``stall_rad_s``) and the target still points into the force for ``stall_s``: the
-  arm is stuck on an object.  The target becomes the tool's position backed off ``retreat_m``
+- **Contact approach speed.** From ``contact_speed_n`` on, the target may go into the contact
+  only as fast as ``contact_speed_m_s``, slowing linearly to 5 % of it as the force nears the
+  limit: a plane that starts at the tool and advances at that speed bounds it (fixed once the
+  force limit is reached).  Without it an arm that meets a
+  surface at full speed overshoots the limit by its braking distance (a 0.3 m/s press on the
+  simulated 2 kN/m surface peaked at 187 N against an 80 N limit).
+- **Collision retreat.** |F| at or above ``collision_n`` while the arm has stalled (the tool
+  moved less than ``stall_m`` in ``stall_s``) and the target still points into the force: the
+  arm is stuck on an object.  Measured on the tool's position, not on joint velocities: the
+  drives' velocity readings chatter in contact, a position window does not.  The target becomes the tool's position backed off ``retreat_m``
   along F̂; the operator is pushed back (``Haptic("retreat")``) and teleoperation continues only
   once the master has moved back ``resume_m`` along the mapped force direction — then the clutch
   is recaptured (``rearm``), so nothing jumps.
@@ -56,10 +64,14 @@ class GuardConfig(pydantic.BaseModel):
 
     force_limit_n: float = pydantic.Field(80.0, gt=0.0)
     """Hard limit: never further into a contact above this (the Powerball exerts ~100 N)."""
+    contact_speed_n: float = pydantic.Field(20.0, gt=0.0)
+    """From this contact force on, the approach into the contact is slowed (N)."""
+    contact_speed_m_s: float = pydantic.Field(0.03, gt=0.0)
+    """... to this speed along the force (m/s): 80 N on a 20 kN/m obstacle stops within ~1 mm."""
     collision_n: float = pydantic.Field(60.0, gt=0.0)
     """A stalled arm above this force is stuck on an object: retreat."""
-    stall_rad_s: float = pydantic.Field(0.02, gt=0.0)
-    """Every joint slower than this (rad/s) counts as stalled."""
+    stall_m: float = pydantic.Field(0.002, gt=0.0)
+    """The tool moving less than this (m) within ``stall_s`` counts as stalled."""
     stall_s: float = pydantic.Field(0.1, gt=0.0)
     """Stalled into the force for this long (s) before retreating: not on a passing spike."""
     into_m: float = pydantic.Field(0.002, ge=0.0)
@@ -72,6 +84,8 @@ class GuardConfig(pydantic.BaseModel):
 
     @pydantic.model_validator(mode="after")
     def _limits(self) -> GuardConfig:
+        if self.contact_speed_n >= self.force_limit_n:
+            raise ValueError("contact_speed_n must be < force_limit_n")
         if self.collision_n > self.force_limit_n:
             raise ValueError("collision_n must be <= force_limit_n (a stall at the limit is a "
                              "collision)")
@@ -104,9 +118,11 @@ class ContactGuard:
     def __init__(self, cfg: GuardConfig, frames: MasterSlaveFrames | None = None) -> None:
         self.cfg = cfg
         self.frames = frames if frames is not None else MasterSlaveFrames()
-        self._stall_since: float | None = None
+        self._stall: tuple[float, Vec3] | None = None   # window start: time, tool position
         self._retreat: tuple[Vec3, Vec3, Vec3, Vec3] | None = None  # point, F̂, master0, n_m
-        self._plane: tuple[Vec3, Vec3] | None = None   # force-limit plane: point, normal F̂
+        self._plane: tuple[Vec3, Vec3] | None = None   # limit plane: point, normal F̂
+        self._plane_t = 0.0                            # when the plane last advanced (s)
+        self._plane_fixed = False                      # at the force limit: it stops
         self.counters = {"force_limited": 0, "retreats": 0, "resumed": 0, "keep_out": 0}
         self.last_retreat: dict[str, float] | None = None
 
@@ -114,20 +130,25 @@ class ContactGuard:
     def retreating(self) -> bool:
         return self._retreat is not None
 
+    @property
+    def active(self) -> bool:
+        """Retreating or holding a contact plane: it must see every tick until released."""
+        return self._retreat is not None or self._plane is not None
+
     def reset(self) -> None:
         """Forget stall timing and any retreat (the rig left teleoperation)."""
-        self._stall_since = None
+        self._stall = None
         self._retreat = None
         self._plane = None
+        self._plane_fixed = False
 
-    def __call__(self, t_s: float, target: Vec3, tool: Vec3, qd: tuple[float, ...],
-                 force: Vec3 | None, master_pos: Vec3) -> GuardStep:
+    def __call__(self, t_s: float, target: Vec3, tool: Vec3, force: Vec3 | None,
+                 master_pos: Vec3) -> GuardStep:
         """
         Args:
             t_s: tick time (s).
             target: the mapped target position (BASE, m).
             tool: the tool's measured position (BASE, m, forward kinematics).
-            qd: measured joint velocities (rad/s).
             force: the fresh compensated contact force (BASE, N), or None.
             master_pos: the master handle position (MASTER_BASE, m) of this sample.
         """
@@ -136,7 +157,7 @@ class ContactGuard:
             point, away, m0, n_m = self._retreat
             if _dot(_sub(master_pos, m0), n_m) >= c.resume_m:
                 self._retreat = None
-                self._stall_since = None
+                self._stall = None
                 self.counters["resumed"] += 1
                 return GuardStep(tool, NO_HAPTIC, rearm=True)
             return GuardStep(point, Haptic("retreat", away))
@@ -145,28 +166,20 @@ class ContactGuard:
         if force is not None and math.isfinite(mag) and mag >= c.collision_n:
             f_hat: Vec3 = (force[0] / mag, force[1] / mag, force[2] / mag)
             into = -_dot(_sub(target, tool), f_hat)        # > 0: the target is into the force
-            stalled = max((abs(v) for v in qd), default=0.0) < c.stall_rad_s
-            if stalled and into > c.into_m:
-                if self._stall_since is None:
-                    self._stall_since = t_s
-                elif t_s - self._stall_since >= c.stall_s:
-                    return self._start_retreat(tool, f_hat, master_pos, mag)
-            else:
-                self._stall_since = None
-            if mag >= c.force_limit_n and self._plane is None:
-                self._plane = (tool, f_hat)
+            w = self._stall
+            if into <= c.into_m:
+                self._stall = None
+            elif w is None or math.dist(w[1], tool) > c.stall_m:
+                self._stall = (t_s, tool)                   # (re)start the window here
+            elif t_s - w[0] >= c.stall_s:
+                return self._start_retreat(tool, f_hat, master_pos, mag)
+            if mag >= c.force_limit_n:
+                self._plane_fixed = True
         else:
-            self._stall_since = None
-        if self._plane is not None:
-            if force is None or not mag >= 0.9 * c.force_limit_n:
-                self._plane = None
-            else:
-                point, n = self._plane
-                beyond = -_dot(_sub(target, point), n)
-                if beyond > 0.0:
-                    target = _axpy(beyond, n, target)      # back onto the plane
-                    self.counters["force_limited"] += 1
-                haptic = Haptic("force_limit")
+            self._stall = None
+        target, limited = self._approach(t_s, target, tool, force, mag)
+        if limited:
+            haptic = Haptic("force_limit") if self._plane_fixed else haptic
         for box in c.keep_out:
             inside = all(box.min[i] < target[i] < box.max[i] for i in range(3))
             if inside:
@@ -174,6 +187,45 @@ class ContactGuard:
                 self.counters["keep_out"] += 1
                 haptic = Haptic("wall", push, depth)
         return GuardStep(target, haptic)
+
+    def _approach(self, t_s: float, target: Vec3, tool: Vec3, force: Vec3 | None,
+                  mag: float) -> tuple[Vec3, bool]:
+        """
+        The contact plane: from ``contact_speed_n`` it starts at the tool and advances into the
+        contact at ``contact_speed_m_s``; at the force limit it stops, above it it gives way.
+        It is released only once the force is below 90 % of ``contact_speed_n`` *and* the
+        target no longer presses past it: a plane dropped while the operator still pushes deep
+        would let the arm slam back into the contact at full speed.
+        """
+        c = self.cfg
+        ok = force is not None and math.isfinite(mag) and mag > 0.0
+        if self._plane is None:
+            if not (ok and mag >= c.contact_speed_n):
+                return target, False
+            assert force is not None
+            self._plane = (tool, (force[0] / mag, force[1] / mag, force[2] / mag))
+            self._plane_t = t_s
+        point, n = self._plane
+        if ok and mag >= 0.9 * c.contact_speed_n:
+            assert force is not None
+            n = (force[0] / mag, force[1] / mag, force[2] / mag)   # follow the contact
+        dt = max(0.0, t_s - self._plane_t)
+        step = c.contact_speed_m_s * dt
+        if not self._plane_fixed:            # creep into the contact, slower near the limit
+            ramp = (c.force_limit_n - mag) / (c.force_limit_n - c.contact_speed_n) if ok else 1.0
+            point = _axpy(-step * min(1.0, max(0.05, ramp)), n, point)
+        elif mag > c.force_limit_n:          # over the limit (filter lag, a moving obstacle)
+            point = _axpy(step, n, point)
+        elif mag < 0.9 * c.force_limit_n:    # below the limit again: approach resumes
+            self._plane_fixed = False
+        self._plane, self._plane_t = (point, n), t_s
+        beyond = -_dot(_sub(target, point), n)
+        if beyond <= 0.0:
+            if not (ok and mag >= 0.9 * c.contact_speed_n):
+                self._plane, self._plane_fixed = None, False
+            return target, False
+        self.counters["force_limited"] += 1
+        return _axpy(beyond, n, target), True
 
     def _start_retreat(self, tool: Vec3, f_hat: Vec3, master_pos: Vec3, mag: float) -> GuardStep:
         point = _axpy(self.cfg.retreat_m, f_hat, tool)

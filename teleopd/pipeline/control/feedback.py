@@ -94,7 +94,7 @@ class JointWall(pydantic.BaseModel):
     joint: int = pydantic.Field(ge=1, le=7)
     lower: float | None = None        # rad
     upper: float | None = None        # rad
-    stiffness: float = pydantic.Field(100.0, gt=0.0)   # N·m/rad
+    stiffness: float = pydantic.Field(1000.0, gt=0.0)  # N·m/rad: ~6 kN/m at the handle
 
     @pydantic.model_validator(mode="after")
     def _bounds(self) -> JointWall:
