@@ -71,5 +71,6 @@ class TestFeedbackInMasterAxes:
         m = MasterState(t_ns=0, seq=1, position=(0, 0, 0), orientation=(1, 0, 0, 0),
                         joints=(0.0,) * 7, deadman=True)
         fb = springs(0, w, m, engaged=True)
-        assert fb.stiffness[0] > 0 and fb.stiffness[1] == 0.0
-        assert fb.offset[0] > 0 and fb.offset[1] == 0.0
+        felt = [k * o for k, o in zip(fb.stiffness[:3], fb.offset[:3], strict=True)]
+        assert felt[0] > 0 and abs(felt[1]) < 1e-9 and abs(felt[2]) < 1e-9
+        assert fb.offset[0] == pytest.approx(0.010)
