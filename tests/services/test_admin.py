@@ -306,3 +306,23 @@ class TestStreamPublisher:
         pub.close()
         assert not pub.offer({"a": 1})
         assert 1 == pub.decimated
+
+
+class TestFeedbackProfile:
+    """``teleopctl feedback [--profile NAME]``: the handler, without zenoh."""
+
+    def test_lists_selects_and_refuses(self) -> None:
+        from teleopd.pipeline.control.feedback import FeedbackConfig, SpringMapper
+        from teleopd.services.admin.handlers import feedback_profile
+
+        springs = SpringMapper(FeedbackConfig())
+        listed = feedback_profile(springs, {})
+        assert listed["ok"] and listed["profile"] == "average"
+        assert "participant-7" in listed["profiles"] and listed["force_cap_n"] == 25.3
+        chosen = feedback_profile(springs, {"profile": "participant-3"})
+        assert chosen["ok"] and springs.profile == "participant-3"
+        assert chosen["force_cap_n"] == 30.0          # participant 3: Sx max 3000 N/m x 10 mm
+        bad = feedback_profile(springs, {"profile": "nobody"})
+        assert not bad["ok"] and "unknown" in bad["error"] and springs.profile == "participant-3"
+        typo = feedback_profile(springs, {"profil": "average"})
+        assert not typo["ok"] and "profil" in typo["error"]
