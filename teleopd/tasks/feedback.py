@@ -19,8 +19,7 @@ from dataclasses import dataclass
 
 from teleopd.core.messages import Feedback, MasterState, Wrench
 from teleopd.drivers.contracts.master import MasterLink
-from teleopd.pipeline.control.feedback import NO_HAPTIC as NO_H
-from teleopd.pipeline.control.feedback import Haptic, SpringMapper
+from teleopd.pipeline.control.feedback import NO_HAPTIC, Haptic, SpringMapper
 from teleopd.pipeline.control.teleop_state import State
 from teleopd.runtime.channels import Cell, Latest
 
@@ -53,6 +52,6 @@ async def run(p: FeedbackPorts) -> None:
         last = p.wrench.peek()
         m = p.master_link.read() or p.master.peek()
         fb = p.springs(time.monotonic_ns(), w.value if w is not None else None, m,
-                       engaged=p.state.peek() is State.TELEOP, haptic=p.haptic.peek() or NO_H)
+                       engaged=p.state.peek() is State.TELEOP, haptic=p.haptic.peek() or NO_HAPTIC)
         p.master_link.send_feedback(fb)
         p.feedback.publish(fb)
