@@ -104,11 +104,14 @@ class TestCollisionRetreat:
 class TestKeepOut:
     def test_target_in_a_box_goes_to_its_nearest_face(self) -> None:
         box = KeepOutBox(min=(0.3, -0.1, 0.0), max=(0.5, 0.1, 0.2), name="pipe")
-        g = ContactGuard(GuardConfig(keep_out=(box,)))
+        g = ContactGuard(GuardConfig(keep_out=(box,), keep_out_margin_m=0.005))
         s = g(0.0, (0.4, 0.0, 0.19), (0.4, 0.0, 0.25), None, (0.6, 0.0, 0.5))
-        assert s.position == pytest.approx((0.4, 0.0, 0.2))
+        assert s.position == pytest.approx((0.4, 0.0, 0.205))   # the face + the 5 mm margin
         assert s.haptic.notice == "wall" and s.haptic.push_base == UP
-        assert s.haptic.depth_m == pytest.approx(0.01)
+        assert s.haptic.depth_m == pytest.approx(0.015)
+        # inside the margin only: pushed out too
+        m = g(0.0, (0.4, 0.0, 0.203), (0.4, 0.0, 0.25), None, (0.6, 0.0, 0.5))
+        assert m.position == pytest.approx((0.4, 0.0, 0.205)) and m.haptic.notice == "wall"
         outside = g(0.0, (0.4, 0.0, 0.25), (0.4, 0.0, 0.25), None, (0.6, 0.0, 0.5))
         assert outside.haptic.notice == ""
 

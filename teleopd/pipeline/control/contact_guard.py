@@ -21,8 +21,9 @@ applied to the Cartesian target between the telemapping and the IK.
   along F̂; the operator is pushed back (``Haptic("retreat")``) and teleoperation continues only
   once the master has moved back ``resume_m`` along the mapped force direction — then the clutch
   is recaptured (``rearm``), so nothing jumps.
-- **Keep-out boxes** (BASE, axis-aligned): a target inside one is moved to its nearest face and
-  the operator feels a wall there.
+- **Keep-out boxes** (BASE, axis-aligned): a target inside one (grown by
+  ``keep_out_margin_m``, the braking distance) is moved to its nearest face and the operator
+  feels a wall there.
 
 Pure: no I/O, no clock (time comes in as ``t_s``).  Orientation is not guarded (a contact is
 pushed into by translation; rotating into it is left to the force limit of the next tick).
@@ -81,6 +82,9 @@ class GuardConfig(pydantic.BaseModel):
     resume_m: float = pydantic.Field(0.01, gt=0.0)
     """How far the master must move back along the force (m, MASTER_BASE) to continue."""
     keep_out: tuple[KeepOutBox, ...] = ()
+    keep_out_margin_m: float = pydantic.Field(0.005, ge=0.0, le=0.1)
+    """The target stays this far outside every box: the arm's braking distance (~2 mm at
+    45 mm/s) must not carry the tool in."""
 
     @pydantic.model_validator(mode="after")
     def _limits(self) -> GuardConfig:
@@ -112,6 +116,10 @@ def _dot(a: Vec3, b: Vec3) -> float:
 
 def _axpy(a: float, x: Vec3, y: Vec3) -> Vec3:
     return (y[0] + a * x[0], y[1] + a * x[1], y[2] + a * x[2])
+
+
+def _unit(v: Vec3, norm: float) -> Vec3:
+    return (v[0] / norm, v[1] / norm, v[2] / norm)
 
 
 class ContactGuard:
@@ -164,7 +172,7 @@ class ContactGuard:
         haptic = NO_HAPTIC
         mag = math.sqrt(_dot(force, force)) if force is not None else 0.0
         if force is not None and math.isfinite(mag) and mag >= c.collision_n:
-            f_hat: Vec3 = (force[0] / mag, force[1] / mag, force[2] / mag)
+            f_hat = _unit(force, mag)
             into = -_dot(_sub(target, tool), f_hat)        # > 0: the target is into the force
             w = self._stall
             if into <= c.into_m:
@@ -180,10 +188,11 @@ class ContactGuard:
         target, limited = self._approach(t_s, target, tool, force, mag)
         if limited:
             haptic = Haptic("force_limit") if self._plane_fixed else haptic
+        m = c.keep_out_margin_m
         for box in c.keep_out:
-            inside = all(box.min[i] < target[i] < box.max[i] for i in range(3))
+            inside = all(box.min[i] - m < target[i] < box.max[i] + m for i in range(3))
             if inside:
-                target, push, depth = _to_nearest_face(box, target)
+                target, push, depth = _to_nearest_face(box, target, m)
                 self.counters["keep_out"] += 1
                 haptic = Haptic("wall", push, depth)
         return GuardStep(target, haptic)
@@ -203,12 +212,12 @@ class ContactGuard:
             if not (ok and mag >= c.contact_speed_n):
                 return target, False
             assert force is not None
-            self._plane = (tool, (force[0] / mag, force[1] / mag, force[2] / mag))
+            self._plane = (tool, _unit(force, mag))
             self._plane_t = t_s
         point, n = self._plane
         if ok and mag >= 0.9 * c.contact_speed_n:
             assert force is not None
-            n = (force[0] / mag, force[1] / mag, force[2] / mag)   # follow the contact
+            n = _unit(force, mag)                  # follow the contact
         dt = max(0.0, t_s - self._plane_t)
         step = c.contact_speed_m_s * dt
         if not self._plane_fixed:            # creep into the contact, slower near the limit
@@ -231,24 +240,27 @@ class ContactGuard:
         point = _axpy(self.cfg.retreat_m, f_hat, tool)
         d = self.frames.force_to_master(f_hat)
         n = math.sqrt(_dot(d, d))
-        n_m: Vec3 = (d[0] / n, d[1] / n, d[2] / n) if n > 0 else (0.0, 0.0, 1.0)
+        n_m = _unit(d, n) if n > 0 else (0.0, 0.0, 1.0)
         self._retreat = (point, f_hat, master_pos, n_m)
         self.counters["retreats"] += 1
         self.last_retreat = {"force_n": round(mag, 1), "retreat_m": self.cfg.retreat_m}
         return GuardStep(point, Haptic("retreat", f_hat))
 
 
-def _to_nearest_face(box: KeepOutBox, p: Vec3) -> tuple[Vec3, Vec3, float]:
-    """The point moved to the box's nearest face, that face's outward normal, the depth."""
+def _to_nearest_face(box: KeepOutBox, p: Vec3, margin: float) -> tuple[Vec3, Vec3, float]:
+    """The point moved to the nearest face of the box grown by ``margin``, that face's outward
+    normal, and how deep the point was inside the grown box."""
+    lo = [v - margin for v in box.min]
+    hi = [v + margin for v in box.max]
     best = (math.inf, 0, 0.0)
     for i in range(3):
-        for sign, face in ((-1.0, box.min[i]), (1.0, box.max[i])):
+        for sign, face in ((-1.0, lo[i]), (1.0, hi[i])):
             d = abs(p[i] - face)
             if d < best[0]:
                 best = (d, i, sign)
     depth, axis, sign = best
     q = list(p)
-    q[axis] = box.min[axis] if sign < 0 else box.max[axis]
+    q[axis] = lo[axis] if sign < 0 else hi[axis]
     n = [0.0, 0.0, 0.0]
     n[axis] = sign
     return (q[0], q[1], q[2]), (n[0], n[1], n[2]), depth
