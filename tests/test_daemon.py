@@ -15,7 +15,8 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -72,24 +73,34 @@ def sim_config(port: int, state: Path) -> str:
     return text
 
 
-@pytest.fixture(scope="module")
-def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
-    tmp = tmp_path_factory.mktemp("daemon")
+@contextmanager
+def running_daemon(tmp: Path, edit: Callable[[str], str] = lambda text: text) -> Iterator[Daemon]:
+    """``teleopd run`` on the packaged simulated rig (``edit`` may change its config) in ``tmp``;
+    stopped on exit (SIGTERM, then SIGKILL after 10 s)."""
     port = free_loopback_port()
     cfg = tmp / "sim.toml"
-    cfg.write_text(sim_config(port, tmp / "state"))
+    cfg.write_text(edit(sim_config(port, tmp / "state")))
     log = tmp / "teleopd.runtime.log"
     with log.open("w") as fh:
         proc = subprocess.Popen([sys.executable, "-m", "teleopd.app.cli", "run", "--config", str(cfg),
                                  "--log-format", "json"], stdout=fh, stderr=subprocess.STDOUT,
                                 text=True)
-    d = Daemon(proc, f"tcp/127.0.0.1:{port}", log, tmp / "state")
     try:
-        yield d
+        yield Daemon(proc, f"tcp/127.0.0.1:{port}", log, tmp / "state")
     finally:
         if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
+    with running_daemon(tmp_path_factory.mktemp("daemon")) as d:
+        yield d
 
 
 def _calibrated(daemon: Daemon) -> None:

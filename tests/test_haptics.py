@@ -13,8 +13,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -28,9 +26,9 @@ from teleopd.ctl.client import AdminClient
 from teleopd.runtime.gc_tuning import RealtimeConfig
 from teleopd.sim.hand import HandParams
 from teleopd.sim.operator import HOME, JOINTS_HOME, TOOL_DOWN, OperatorProcess
-from teleopd.transport.zenoh_link import ZenohConfig, free_loopback_port, open_session
+from teleopd.transport.zenoh_link import ZenohConfig, open_session
 
-from tests.test_daemon import PREFIX, Daemon, sim_config
+from tests.test_daemon import PREFIX, Daemon, running_daemon
 
 K_MIN_DX = 7.9        # the smallest Table 4.1 stiffness (Sy 790 N/m) x 10 mm
 CAP_N = 25.3          # the default cap: the largest Table 4.2 stiffness (Sz 2530 N/m) x 10 mm
@@ -90,56 +88,41 @@ class Rig:
         return [r for r in self.op.felt(4000) if r["t_ns"] >= t_ns]
 
 
+def _without_operator(text: str) -> str:
+    assert text.count("[sim.operator]\nenabled = true") == 1
+    return text.replace("[sim.operator]\nenabled = true", "[sim.operator]\nenabled = false")
+
+
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
     tmp = tmp_path_factory.mktemp("haptics")
-    port = free_loopback_port()
-    text = sim_config(port, tmp / "state")
-    assert text.count("[sim.operator]\nenabled = true") == 1
-    text = text.replace("[sim.operator]\nenabled = true", "[sim.operator]\nenabled = false")
-    cfg = tmp / "sim.toml"
-    cfg.write_text(text)
-    log = tmp / "teleopd.runtime.log"
-    with log.open("w") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "teleopd.app.cli", "run", "--config",
-                                 str(cfg), "--log-format", "json"], stdout=fh,
-                                stderr=subprocess.STDOUT, text=True)
-    endpoint = f"tcp/127.0.0.1:{port}"
-    daemon = Daemon(proc, endpoint, log, tmp / "state")
-    op: OperatorProcess | None = None
-    try:
+    with running_daemon(tmp, _without_operator) as daemon:
         daemon.wait_status(lambda s: True, 60.0, "the daemon answering")
         op = asyncio.run(OperatorProcess.start(
-            ZenohConfig(mode="client", listen=(), connect=(endpoint,), prefix=PREFIX), tmp,
+            ZenohConfig(mode="client", listen=(), connect=(daemon.endpoint,), prefix=PREFIX),
+            tmp,
             # as the packaged rig runs its operator (sim.toml): FIFO 10 where allowed, so two
             # busy daemons on the machine cannot starve the master's 200 Hz thread
             RealtimeConfig(sched_fifo_priority=10, switch_interval_s=0.0005),
             script="hold", start_delay_s=0.5, hand=HandParams(stiffness_n_per_m=1000.0)))
-        for _ in range(3):   # an arc aborted by a sensor hiccup on a busy machine: ask again
-            st = daemon.wait_status(lambda s: (daemon.state / "ft_calibration.json").exists()
-                                    or "calibration aborted" in s["daemon"]["message"], 120.0,
-                                    "the start-up calibration")
-            if (daemon.state / "ft_calibration.json").exists():
-                break
-            daemon.call("disable")   # out of teleop; the held deadman gives no fresh press
-            daemon.call("enable")
-            assert daemon.call("calibrate")["ok"], st["daemon"]
-        daemon.wait_status(lambda s: (daemon.state / "ft_calibration.json").exists()
-                           and s["daemon"]["state"] != "calibrating", 60.0,
-                           "the start-up calibration")
-        rig = Rig(daemon, op, endpoint)
-        yield rig
-        rig.client.close()
-    finally:
-        if op is not None:
+        try:
+            for _ in range(3):   # an arc aborted by a sensor hiccup on a busy machine: ask again
+                st = daemon.wait_status(lambda s: (daemon.state / "ft_calibration.json").exists()
+                                        or "calibration aborted" in s["daemon"]["message"],
+                                        120.0, "the start-up calibration")
+                if (daemon.state / "ft_calibration.json").exists():
+                    break
+                daemon.call("disable")   # out of teleop; the held deadman gives no fresh press
+                daemon.call("enable")
+                assert daemon.call("calibrate")["ok"], st["daemon"]
+            daemon.wait_status(lambda s: (daemon.state / "ft_calibration.json").exists()
+                               and s["daemon"]["state"] != "calibrating", 60.0,
+                               "the start-up calibration")
+            rig = Rig(daemon, op, daemon.endpoint)
+            yield rig
+            rig.client.close()
+        finally:
             asyncio.run(op.stop(5.0))
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
 
 
 def q4_of(x: tuple[float, float, float]) -> float:
